@@ -25,6 +25,7 @@ import numpy as np
 import numpy.typing as npt
 
 from hal.errors import InputError
+from hal.read_ahead import read_ahead
 from hal.types import GreyImage
 
 FloatArray = npt.NDArray[np.float64]
@@ -84,7 +85,13 @@ class Clip:
         return len(self.t_s)
 
     def frames(self) -> Iterator[GreyImage]:
-        """Decode the frames in order: grey, cropped to the ROI, exactly `n_frames` of them."""
+        """Decode the frames in order: grey, cropped to the ROI, exactly `n_frames` of them.
+
+        They are decoded a few frames ahead in a background thread (`hal.read_ahead`).
+        """
+        return read_ahead(self._decode())
+
+    def _decode(self) -> Iterator[GreyImage]:
         capture = cv2.VideoCapture(str(self.video_path))
         if not capture.isOpened():
             raise InputError(f"{self.video_path}: OpenCV cannot open this video")

@@ -56,6 +56,12 @@ class TrackerConfig:
     keyframe_spacing_px: float = 0.5  # new keyframe when farther than this from all others
     max_keyframes: int = 128  # bounded memory (128 x 512x512 = 32 MiB); then reuse
     register_while_learning: bool = False  # on real clips registration helps only after calibration
+    # After calibration, a keyframe older than this (s) whose registration agreed is re-taken
+    # from the current frame at the registered positions (0 = never). Where speckle renews over
+    # minutes a stale keyframe can no longer pin the tissue; on the real clips the calibration's
+    # keyframes stay good and re-taking them costs accuracy, so it is off (docs/drift.md).
+    refresh_age_s: float = 0.0
+    refresh_min_agree: float = 0.9  # share of the registered points that must agree to refresh
     gap_s: float = 0.1  # a pause longer than this between frames triggers re-acquisition
     fb_check: bool = False  # full forward-backward check each frame (slow; for comparison)
     fb_max_px: float = 1.0
@@ -75,11 +81,13 @@ class Keyframes:
 
     images: list[GreyImage] = field(default_factory=list)
     thumbs: list[npt.NDArray[np.float32]] = field(default_factory=list)
+    taken_s: list[float] = field(default_factory=list)  # stream time each image was taken
     # All keyframes' points in one array (grown by doubling), so the per-frame search does not
     # re-stack them; `points` is a view of its filled part.
     _stack: npt.NDArray[np.float32] = field(default_factory=lambda: np.zeros((0, 0, 2), np.float32))
+    _diff: npt.NDArray[np.float32] = field(default_factory=lambda: np.zeros((0, 0, 2), np.float32))
 
-    def add(self, image: GreyImage, points: Points) -> None:
+    def add(self, image: GreyImage, points: Points, t_s: float = 0.0) -> None:
         count = len(self.images)
         if count == len(self._stack):
             grown = np.zeros((max(8, 2 * count), len(points), 2), dtype=np.float32)
@@ -89,6 +97,14 @@ class Keyframes:
         self._stack[count] = points
         self.images.append(image.copy())
         self.thumbs.append(_thumbnail(image))
+        self.taken_s.append(t_s)
+
+    def replace(self, index: int, image: GreyImage, points: Points, t_s: float) -> None:
+        """Re-take keyframe `index` from `image` in place (no allocation but the thumbnail)."""
+        np.copyto(self.images[index], image)
+        self._stack[index] = points
+        self.thumbs[index] = _thumbnail(image)
+        self.taken_s[index] = t_s
 
     @property
     def points(self) -> npt.NDArray[np.float32]:
@@ -105,8 +121,13 @@ class Keyframes:
             return 0, float("inf")
         # Mean |difference| over the healthy points as one matrix-vector product with 0/1
         # weights: indexing the healthy points out of every keyframe would copy them each frame.
+        # The difference goes into a buffer kept between frames (it is 1 MB at 128 keyframes
+        # of 1000 points: a fresh one each frame costs more than the arithmetic).
         count = len(self.images)
-        diff = self._stack[:count] - points
+        if self._diff.shape[0] < count or self._diff.shape[1:] != points.shape:
+            self._diff = np.empty_like(self._stack)
+        diff = self._diff[:count]
+        np.subtract(self._stack[:count], points, out=diff)
         np.abs(diff, out=diff)
         weights = np.repeat(healthy, 2).astype(np.float32)
         distance = diff.reshape(count, -1) @ weights / (2 * n_healthy)
@@ -144,7 +165,7 @@ class PointTracker:
                 f"{config.min_points}): check the ROI and the image (gel, gain, probe contact)"
             )
         keyframes = Keyframes()
-        keyframes.add(reference, points)
+        keyframes.add(reference, points, t_s or 0.0)
         self._start(keyframes, config, t_s)
 
     @classmethod
@@ -155,6 +176,7 @@ class PointTracker:
         tracker = cls.__new__(cls)
         tracker._start(keyframes, config, t_s)
         tracker.learning = False
+        tracker._restored = True  # the stored keyframes' ages start at the first live frame
         return tracker
 
     def _start(self, keyframes: Keyframes, config: TrackerConfig, t_s: float | None) -> None:
@@ -168,6 +190,9 @@ class PointTracker:
         self._previous = self.reference
         self._previous_t_s = t_s
         self._frame_index = 0
+        self._now_s = t_s or 0.0
+        self._restored = False
+        self.refreshes = 0  # keyframes re-taken since start
         self.disagreements = 0  # registrations rejected since start: a tracking-quality signal
         self._register_criteria = (
             cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
@@ -192,6 +217,11 @@ class PointTracker:
         )
         self._previous_t_s = t_s
         self._frame_index += 1
+        # Without frame times, the nominal frame period keeps the keyframes' ages.
+        self._now_s = t_s if t_s is not None else self._now_s + 1.0 / 63.0
+        if self._restored:
+            self.keyframes.taken_s[:] = [self._now_s] * len(self.keyframes)
+            self._restored = False
         if gap and self._keyframe_looks_closer(frame):
             step = self.reacquire(frame)
         else:
@@ -233,7 +263,7 @@ class PointTracker:
             and distance > c.keyframe_spacing_px
             and len(self.keyframes) < c.max_keyframes
         ):
-            self.keyframes.add(frame, moved)
+            self.keyframes.add(frame, moved, self._now_s)
             index = len(self.keyframes) - 1
         elif registering:
             share = np.arange(self._frame_index % c.register_share, self.n_points, c.register_share)
@@ -253,10 +283,23 @@ class PointTracker:
                 # Disagreement is not a loss: the keyframe may just be too far from this
                 # posture for LK to reach. Keep the frame-to-frame position then.
                 moved[share[agree]] = target[agree]
-                self.disagreements += len(share) - int(agree.sum())
+                n_agree = int(agree.sum())
+                self.disagreements += len(share) - n_agree
+                if self._stale(index) and n_agree >= c.refresh_min_agree * len(share):
+                    self.keyframes.replace(index, frame, moved, self._now_s)
+                    self.refreshes += 1
         self.points = moved
         self.healthy = healthy
         return TrackStep(self.n_healthy, index, False, registered)
+
+    def _stale(self, index: int) -> bool:
+        """Is keyframe `index` old enough to be re-taken (never during calibration)?"""
+        age_limit = self.config.refresh_age_s
+        return (
+            age_limit > 0
+            and not self.learning
+            and self._now_s - self.keyframes.taken_s[index] > age_limit
+        )
 
     def _lk_pass(
         self,

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import numpy.typing as npt
 
@@ -33,7 +34,9 @@ class ImageCheck:
     def blank(self, image: GreyImage) -> bool:
         s = self.config.subsample
         view = image[::s, ::s]
-        return bool(view.mean() < self.config.blank_mean or view.std() < self.config.blank_std)
+        # OpenCV's one pass over the strided view: numpy's mean then std are two, plus a copy.
+        mean, std = cv2.meanStdDev(np.ascontiguousarray(view))
+        return bool(mean[0, 0] < self.config.blank_mean or std[0, 0] < self.config.blank_std)
 
     def frozen(self, image: GreyImage) -> bool:
         previous = self._previous
@@ -41,7 +44,9 @@ class ImageCheck:
             self._previous = image.copy()
             self._identical = 0
             return False
-        if np.array_equal(previous, image):
+        # The largest absolute difference, in one pass with no temporary (array_equal makes a
+        # frame-sized boolean array).
+        if cv2.norm(previous, image, cv2.NORM_INF) == 0:
             self._identical += 1
         else:
             self._identical = 0
