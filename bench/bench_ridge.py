@@ -1,29 +1,42 @@
 """Ridge fit with lambda selection against a plain primal solve, on the same data, same run.
 
 The issue's target is ``fit_ridge(X, y, "auto")`` (grid and cross-validation included) in at most
-1.5x the time of the plainest primal solve: form X^T X + 10 I and solve it. Also timed, against
-the same baseline: ``criterion="gcv"`` (the route without eigenvectors) and the fixed-lambda fit.
+1.5x the time of the plainest primal solve: form X^T X + 10 I and solve it. The default "auto"
+scores the grid on every k-th frame once there are 800 frames or more (``select_frames``), then
+fits all frames by one Cholesky; timed against the same baseline in the same run are also the
+exact all-frames route (``select_frames=None``: eigendecomposition, or for GCV one tridiagonal
+reduction), block CV, the fixed-lambda fit, and both with ``keep_downdate=True`` (what the
+calibration fits, so that lost points can be dropped exactly).
 
 Times are medians of interleaved repeats, so load from other processes hits all sides alike; the
 result is the ratio, never an absolute time. The baseline gets the same raw X and skips the
 standardization and checks the real fit does, and it is the faster of ``np.linalg.solve`` and
 ``cho_factor/cho_solve``: the ratio is not flattered.
 
-Run: ``python -m bench.bench_ridge``; another driver can call ``run()`` and collect its dict.
+``--selection`` measures instead whether the subsample selection is faithful: on the stream
+protocol of simulated trials (calibrate on trial 1, estimate the others causally) and of real
+clips, the lambda each route chooses and the test RMSE of the model it gives, for each
+criterion (``run_selection``, docs/ridge.md).
+
+Run: ``python -m bench.bench_ridge [--selection [--quick]]``; another driver can call ``run()``
+and collect its dict.
 """
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
+import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 import scipy.linalg as sla
 
-from firmware_py.estimation.ridge import fit_ridge
+from firmware_py.estimation.ridge import Criterion, RidgeModel, fit_ridge
 
 Arr = npt.NDArray[np.float64]
 SHAPES = ((3000, 2000), (400, 2000))
@@ -86,7 +99,16 @@ def _contenders(X: Arr, y: Arr) -> dict[str, Callable[[], object]]:
         "plain_solve_s": lambda: plain_solve(X, y),
         "fit_lam10_s": lambda: fit_ridge(X, y, 10.0),
         "fit_auto_s": lambda: fit_ridge(X, y, "auto"),
-        "fit_auto_gcv_s": lambda: fit_ridge(X, y, "auto", criterion="gcv"),
+        "fit_auto_block_s": lambda: fit_ridge(X, y, "auto", criterion="block"),
+        "fit_auto_all_frames_s": lambda: fit_ridge(X, y, "auto", select_frames=None),
+        "fit_auto_gcv_all_frames_s": lambda: fit_ridge(
+            X, y, "auto", criterion="gcv", select_frames=None
+        ),
+        "fit_lam10_downdate_s": lambda: fit_ridge(X, y, 10.0, keep_downdate=True),
+        "fit_auto_downdate_s": lambda: fit_ridge(X, y, "auto", keep_downdate=True),
+        "fit_auto_all_frames_downdate_s": lambda: fit_ridge(
+            X, y, "auto", select_frames=None, keep_downdate=True
+        ),
     }
 
 
@@ -99,6 +121,19 @@ def _median_times(fns: dict[str, Callable[[], object]], repeats: int) -> dict[st
             fn()
             times[name].append(time.perf_counter() - t0)
     return {k: float(np.median(v)) for k, v in times.items()}
+
+
+# (column, key in the case dict, header): the ratios the table prints, auto first.
+RATIOS = (
+    ("ratio_auto", "fit_auto_s", "auto"),
+    ("ratio_auto_block", "fit_auto_block_s", "block"),
+    ("ratio_auto_all_frames", "fit_auto_all_frames_s", "auto all"),
+    ("ratio_auto_gcv", "fit_auto_gcv_all_frames_s", "gcv all"),
+    ("ratio_lam10", "fit_lam10_s", "lam 10"),
+    ("ratio_lam10_downdate", "fit_lam10_downdate_s", "10+dd"),
+    ("ratio_auto_downdate", "fit_auto_downdate_s", "auto+dd"),
+    ("ratio_auto_all_frames_downdate", "fit_auto_all_frames_downdate_s", "all+dd"),
+)
 
 
 def run(
@@ -115,17 +150,19 @@ def run(
         for kind in kinds:
             X, y = makers[kind](n, p, np.random.default_rng(seed))
             model = fit_ridge(X, y, "auto")  # warm-up, and the facts for the table
+            exact = fit_ridge(X, y, "auto", select_frames=None)
             t = _median_times(_contenders(X, y), repeats)
             baseline = min(t["plain_cholesky_s"], t["plain_solve_s"])
+            ratios = {column: t[key] / baseline for column, key, _ in RATIOS}
             cases[f"{n}x{p}/{kind}"] = {
                 **t,
+                **ratios,
                 "baseline_s": baseline,
-                "ratio_auto": t["fit_auto_s"] / baseline,
-                "ratio_auto_gcv": t["fit_auto_gcv_s"] / baseline,
-                "ratio_lam10": t["fit_lam10_s"] / baseline,
                 "solver": model.solver,
                 "lam_auto": model.lam,
-                "meets_target": t["fit_auto_s"] / baseline <= TARGET_RATIO,
+                "lam_auto_all_frames": exact.lam,
+                "stride": 1 if model.cv is None else model.cv.stride,
+                "meets_target": ratios["ratio_auto"] <= TARGET_RATIO,
             }
     return {
         "cases": cases,
@@ -136,25 +173,194 @@ def run(
     }
 
 
-def main() -> None:
-    result = run()
-    head = (
-        f"{'case':<20} {'solver':<7} {'base s':>7} {'lam=10 s':>8} {'auto s':>7} {'gcv s':>7}"
-        f" {'auto/base':>9} {'gcv/base':>8} {'10/base':>7} {'lam*':>6}"
+def report(result: dict[str, Any]) -> None:
+    """The timing table: every route as a ratio to the baseline of the same case."""
+    head = f"{'case':<20} {'solver':<7} {'base s':>6} " + " ".join(
+        f"{label:>8}" for _, _, label in RATIOS
     )
+    head += f" {'k':>2} {'lam*':>6} {'all:lam*':>8}"
+    print("each route / plain primal solve (dd: keep_downdate=True, all: select_frames=None)")
     print(head)
     print("-" * len(head))
     for name, c in result["cases"].items():
         print(
-            f"{name:<20} {c['solver']:<7} {c['baseline_s']:>7.3f} {c['fit_lam10_s']:>8.3f} "
-            f"{c['fit_auto_s']:>7.3f} {c['fit_auto_gcv_s']:>7.3f} {c['ratio_auto']:>8.2f}x "
-            f"{c['ratio_auto_gcv']:>7.2f}x {c['ratio_lam10']:>6.2f}x {c['lam_auto']:>6.3g}"
+            f"{name:<20} {c['solver']:<7} {c['baseline_s']:>6.3f} "
+            + " ".join(f"{c[column]:>7.2f}x" for column, _, _ in RATIOS)
+            + f" {c['stride']:>2} {c['lam_auto']:>6.3g} {c['lam_auto_all_frames']:>8.3g}"
         )
     lo, hi = result["load_avg"]
     print(
         f"median of {result['repeats']} interleaved repeats; target auto/base <= "
         f"{result['target_ratio']}; load average {lo:.2f} -> {hi:.2f} on {result['cpus']} CPUs"
     )
+
+
+# --- is the subsample selection faithful? ---------------------------------------------------
+
+CRITERIA: tuple[Criterion, ...] = ("loo", "block", "gcv")
+
+
+@dataclasses.dataclass
+class _Calibration:
+    """One calibration, tracked once: its features, and a way to estimate the test frames."""
+
+    calibrator: Any  # Calibrator (imported lazily: the timing bench needs no tracker)
+    kept: npt.NDArray[np.bool_]
+    features: Arr
+    angles: Arr
+    fs_hz: float
+
+
+def _calibrate(recordings: Sequence[Any], config: Any) -> _Calibration:
+    """Track the calibration clips as the stream protocol does, keep their features."""
+    from firmware_py.estimation.estimator import Calibrator, point_features
+    from firmware_py.estimation.protocols import frame_rate_hz
+
+    calibrator = Calibrator(config)
+    for recording in recordings:
+        for frame, t, angle in zip(
+            recording.frames(), recording.t_s, recording.angle_deg, strict=True
+        ):
+            calibrator.add(frame, float(t), float(angle))
+    fs = frame_rate_hz(np.concatenate([r.t_s for r in recordings]))
+    kept = calibrator.fit(fs).kept  # the points the stream protocol keeps (and the tracker set)
+    features = np.stack([point_features(p, kept) for p in calibrator.points])
+    return _Calibration(calibrator, kept, features, np.asarray(calibrator.angles), fs)
+
+
+def _models(cal: _Calibration, stride: int) -> dict[str, RidgeModel]:
+    """Per criterion: all frames, every stride-th frame, and the subsample's lambda unscaled.
+
+    "unscaled" uses the subsample's best penalty as is on all frames (lam_s, not
+    lam_s * n / n_s): the choice if frames were independent draws, where the optimal penalty of
+    the summed data term does not grow with the number of frames. Shown to tell which of the
+    two equivalences the data follow.
+    """
+    n = len(cal.angles)
+    select = n // stride  # selection_stride(n, select) == stride for stride >= 2
+    n_s = math.ceil(n / stride)
+    out: dict[str, RidgeModel] = {}
+    for criterion in CRITERIA:
+        common: dict[str, Any] = {"criterion": criterion, "keep_downdate": True}
+        out[f"{criterion}/all"] = fit_ridge(
+            cal.features, cal.angles, "auto", select_frames=None, **common
+        )
+        sub = fit_ridge(cal.features, cal.angles, "auto", select_frames=select, **common)
+        assert sub.cv is not None and sub.cv.stride == stride
+        out[f"{criterion}/every {stride}"] = sub
+        out[f"{criterion}/unscaled"] = fit_ridge(
+            cal.features, cal.angles, sub.lam * n_s / n, keep_downdate=True
+        )
+    return out
+
+
+def _test_rmse(
+    cal: _Calibration, models: dict[str, RidgeModel], tests: Sequence[Any]
+) -> dict[str, float]:
+    """Each model's causal estimate of the test clips (pooled RMSE), all on one tracked stream."""
+    from firmware_py.estimation.estimator import Estimator
+    from firmware_py.estimation.metrics import rmse
+
+    tracker = cal.calibrator.tracker
+    config = cal.calibrator.config
+    estimators = {
+        name: Estimator(tracker, model, cal.kept, config.filter, cal.fs_hz)
+        for name, model in models.items()
+    }
+    first, *others = estimators
+    estimates: dict[str, list[float]] = {name: [] for name in estimators}
+    for recording in tests:
+        for frame, t in zip(recording.frames(), recording.t_s, strict=True):
+            estimates[first].append(estimators[first].step(frame, float(t)).angle_deg)
+            for name in others:
+                estimates[name].append(estimators[name].estimate().angle_deg)
+    truth = np.concatenate([r.angle_deg for r in tests])
+    return {name: rmse(truth, np.asarray(values)) for name, values in estimates.items()}
+
+
+def _study(name: str, cal: _Calibration, tests: Sequence[Any], stride: int) -> dict[str, Any]:
+    models = _models(cal, stride)
+    return {
+        "case": name,
+        "frames": len(cal.angles),
+        "features": cal.features.shape[1],
+        "stride": stride,
+        "lam": {k: m.lam for k, m in models.items()},
+        "test_rmse_deg": _test_rmse(cal, models, tests),
+    }
+
+
+def run_selection(quick: bool = False, seed: int = 0) -> dict[str, Any]:
+    """The faithfulness study: simulated stream protocol, then real clips (if present).
+
+    Simulated: 5 trials of 6 cycles at 256 px, 400 points, calibrate on trial 1 (about 1500
+    frames: stride 3 at the default select_frames) and estimate trials 2-5 causally. Real:
+    the calibrations are short (at most 394 frames), so the default never subsamples them;
+    they are run at stride 3 to see whether the equivalence holds on real tissue motion.
+    """
+    from firmware_py.estimation.estimator import EstimatorConfig
+    from firmware_py.estimation.ridge_cv import selection_stride
+    from firmware_py.estimation.tracking import TrackerConfig
+    from sonojoint.simulation import simulated_session
+
+    from .bench_pipeline import PASSIVE, SPLITS, DataMissingError, load_split
+
+    load_before = os.getloadavg()[0]
+    studies = []
+    session = simulated_session(3 if quick else 5, seed, 6, 256)
+    config = EstimatorConfig(tracker=dataclasses.replace(TrackerConfig(), max_corners=400))
+    cal = _calibrate(session[:1], config)
+    studies.append(
+        _study(f"simulated seed {seed}", cal, session[1:], selection_stride(len(cal.angles), 400))
+    )
+    try:
+        for split in (PASSIVE,) if quick else SPLITS:
+            recordings = load_split(split, None)
+            n_cal = len(split.calibrate)
+            cal = _calibrate(recordings[:n_cal], EstimatorConfig())
+            studies.append(_study(split.name, cal, recordings[n_cal:], 3))
+    except DataMissingError as err:
+        studies.append({"case": "real clips", "error": str(err)})
+    return {"studies": studies, "load_avg": (load_before, os.getloadavg()[0])}
+
+
+def report_selection(result: dict[str, Any]) -> None:
+    for study in result["studies"]:
+        if "error" in study:
+            print(f"{study['case']}: {study['error']}")
+            continue
+        print(
+            f"{study['case']}: {study['frames']} calibration frames x {study['features']} "
+            f"features, subsample every {study['stride']}"
+        )
+        print(f"  {'criterion/route':<18} {'lambda':>9} {'test RMSE deg':>13}")
+        for key, lam in study["lam"].items():
+            print(f"  {key:<18} {lam:>9.4g} {study['test_rmse_deg'][key]:>13.3f}")
+    lo, hi = result["load_avg"]
+    print(f"load average {lo:.2f} -> {hi:.2f}")
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        prog="python -m bench.bench_ridge",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "--selection",
+        action="store_true",
+        help="the faithfulness study (lambda and test RMSE per route) instead of the timing",
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="with --selection: 3 simulated trials, passive only"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="simulator seed for --selection")
+    parser.add_argument("--repeats", type=int, default=5, help="timing repeats (5)")
+    args = parser.parse_args(argv)
+    if args.selection:
+        report_selection(run_selection(args.quick, args.seed))
+    else:
+        report(run(repeats=args.repeats))
 
 
 if __name__ == "__main__":

@@ -88,10 +88,11 @@ def test_fixed_lambda_matches_direct_solve(n: int, p: int) -> None:
 
 
 @pytest.mark.parametrize(("n", "p"), SHAPES)
-def test_eigen_path_matches_direct_solve(n: int, p: int) -> None:
-    """keep_downdate takes the eigendecomposition route; it must give the same weights."""
+def test_downdate_factor_path_matches_direct_solve(n: int, p: int) -> None:
+    """keep_downdate also keeps the Cholesky's factor; it must give the same weights."""
     X, y = make_data(n, p, seed=3)
     model = fit_ridge(X, y, 2.5, keep_downdate=True)
+    assert model.downdate_form == ("inverse_factor" if p <= n else "complement")
     assert rel_err(model.weights_z, direct_weights(*standardize(X, y), 2.5)) < 1e-8
 
 

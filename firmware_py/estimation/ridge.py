@@ -7,14 +7,19 @@ and adds what a device needs:
 - The cheaper of the two equal systems: primal (features x features, Z^T Z + lam I) when there
   are no more features than frames, kernel (frames x frames, Z Z^T + lam I) otherwise. A short
   calibration clip (400 frames, 2000 features) then solves 400 x 400, not 2000 x 2000.
-- ``lam="auto"``: lambda from a log grid by exact leave-one-out (and GCV) computed from ONE
-  eigendecomposition of the smaller Gram matrix, O(n r) per grid value, no refit. GCV alone
-  (``criterion="gcv"``) needs no eigenvectors: one tridiagonal reduction, O(r) per grid value,
-  several times cheaper at the paper's 3000 x 2000 (see bench/bench_ridge.py).
+- ``lam="auto"``: lambda from a log grid by cross-validation computed from one factorization,
+  no refit per lambda (ridge_cv.py). On a long calibration the grid is scored on every k-th
+  frame (at most ``2 * select_frames`` frames, each lambda at its equivalent on the subsample),
+  then ONE Cholesky fit on all frames at the chosen lambda: the whole fit stays near the cost
+  of a plain primal solve (bench/bench_ridge.py, docs/ridge.md). ``select_frames=None`` scores
+  on all frames, from an eigendecomposition of the full Gram matrix (or, for GCV alone, one
+  tridiagonal reduction).
 - The standardization folded into raw-unit weights and an intercept, so that run time is one dot
   product, and a model that is plain arrays (the model file is data, never pickle).
 - An exact downdate for lost points: the model refit without some features, from a stored factor
-  of (Z^T Z + lam I)^-1, without the calibration data.
+  of (Z^T Z + lam I)^-1, without the calibration data. The factor comes from the fit's own
+  Cholesky (primal: the inverse factor C^-T; kernel: Z^T L^-T), or from the eigendecomposition
+  when one was made anyway.
 
 Cross-validation holds the column scales fixed at the calibration statistics; the mean (the
 intercept) is refit exactly, because the hat matrix includes its 1/n term. That is the quantity
@@ -29,21 +34,34 @@ gap on each side, "h-block" CV) instead, exactly, from the same factorization; i
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Literal, TypeAlias, cast
 
 import numpy as np
 import numpy.typing as npt
 import scipy.linalg as sla
-from scipy.linalg import blas, lapack
+from scipy.linalg import lapack
 
-from hal.errors import InputError
+from .ridge_cv import (
+    Criterion,
+    CVCurve,
+    RidgeInputError,
+    Spectrum,
+    cv_curve,
+    default_lambda_grid,
+    gcv_tridiagonal,
+    lambda_grid,
+    select_on_subsample,
+    selection_stride,
+)
 
 __all__ = [
     "DEFAULT_LAMBDA",
+    "DEFAULT_SELECT_FRAMES",
     "CVCurve",
     "Criterion",
+    "DowndateForm",
     "RidgeInputError",
     "RidgeModel",
     "Solver",
@@ -54,29 +72,19 @@ __all__ = [
 Float64Array: TypeAlias = npt.NDArray[np.float64]
 BoolArray: TypeAlias = npt.NDArray[np.bool_]
 Solver: TypeAlias = Literal["auto", "primal", "kernel"]
-Criterion: TypeAlias = Literal["loo", "gcv", "block"]
+DowndateForm: TypeAlias = Literal["complement", "inverse_factor"]
 
 DEFAULT_LAMBDA = 10.0
 """The paper's lambda, on z-scored features and angle."""
 
+DEFAULT_SELECT_FRAMES = 400
+"""``lam="auto"`` scores lambda on every k-th frame once a calibration has twice this many:
+400-799 frames, whose kernel eigendecomposition costs a few percent of a 2000-feature primal
+solve (docs/ridge.md has the faithfulness and timing figures that chose it)."""
+
 # A column whose standard deviation is below this fraction of its mean is constant: its
 # z-score would be rounding noise blown up to unit variance, so it gets weight 0 instead.
 _CONSTANT_RTOL = 1e-12
-# Divide and conquer: the fastest LAPACK driver for all eigenvectors measured here (2000 x 2000:
-# about 1.0 s, MRRR "evr" 1.1-1.2 s). Its deflation would pay off on numerically low-rank data,
-# but tracked points carry sub-pixel noise, so their spectrum has a full-rank tail: no gain seen.
-_EIGH_DRIVER = "evd"
-
-
-class RidgeInputError(InputError, ValueError):
-    """Calibration data or a model cannot be used as given (shape, NaN, no variation)."""
-
-
-def default_lambda_grid(lo: float = 1e-2, hi: float = 1e5, num: int = 25) -> Float64Array:
-    """Log-spaced lambdas for ``lam="auto"``; the paper's 10 lies on the default grid."""
-    if not (0.0 < lo < hi and np.isfinite(hi)) or num < 2:
-        raise RidgeInputError(f"need 0 < lo < hi and num >= 2, got lo={lo}, hi={hi}, num={num}")
-    return np.logspace(np.log10(lo), np.log10(hi), num)
 
 
 def _readonly(a: npt.ArrayLike, dtype: type[np.generic]) -> npt.NDArray[np.generic]:
@@ -84,44 +92,6 @@ def _readonly(a: npt.ArrayLike, dtype: type[np.generic]) -> npt.NDArray[np.gener
     view = np.asarray(a, dtype=dtype).view()
     view.setflags(write=False)
     return view
-
-
-@dataclass(frozen=True, eq=False)
-class CVCurve:
-    """Cross-validated error for every lambda of the grid, in degrees squared."""
-
-    lambdas: Float64Array
-    loo_mse_deg2: Float64Array | None
-    """Exact leave-one-frame-out mean squared error (optimistic on a time series); None when
-    the fast GCV route chose lambda (it computes no leverages)."""
-    gcv_mse_deg2: Float64Array
-    """Generalized cross-validation: LOO with every leverage replaced by the mean leverage."""
-    block_mse_deg2: Float64Array | None
-    """Exact leave-one-block-out error, if it was computed (``criterion="block"``)."""
-    criterion: Criterion
-
-    @property
-    def scores(self) -> Float64Array:
-        """The curve that chose lambda."""
-        curve = {
-            "loo": self.loo_mse_deg2,
-            "gcv": self.gcv_mse_deg2,
-            "block": self.block_mse_deg2,
-        }[self.criterion]
-        if curve is None:
-            raise RidgeInputError(f"criterion is {self.criterion!r} but its curve is not stored")
-        return curve
-
-    @property
-    def best_index(self) -> int:
-        """Index of the lowest error; among equal errors the largest lambda (the safer model)."""
-        s = self.scores
-        return int(s.size - 1 - np.argmin(s[::-1]))
-
-    @property
-    def at_grid_edge(self) -> bool:
-        """True if the best lambda is the grid's first or last: widen the grid and refit."""
-        return self.best_index in (0, self.lambdas.size - 1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -133,7 +103,11 @@ class RidgeModel:
     never disagree. Constant features have std stored as 1 and weight 0. ``kept`` is False for
     features removed by ``without_features``. ``downdate_basis`` (B, features x r) and
     ``downdate_weights_z`` (the full fit's z-space weights) are only present when the model was
-    fitted with ``keep_downdate=True``: (Z^T Z + lam I)^-1 = (I - B B^T) / lam.
+    fitted with ``keep_downdate=True``. ``downdate_form`` says how B gives
+    M = (Z^T Z + lam I)^-1: ``"complement"``, M = (I - B B^T) / lam (from an eigendecomposition,
+    or the kernel Cholesky: r = frames); ``"inverse_factor"``, M = B B^T with B = C^-T the
+    inverse of the primal Cholesky factor (r = features; no subtraction, so no digits lost at
+    small lambda). Model arrays without the form are the older ``"complement"``.
     """
 
     lam: float
@@ -148,6 +122,7 @@ class RidgeModel:
     cv: CVCurve | None = None
     downdate_basis: Float64Array | None = field(default=None, repr=False)
     downdate_weights_z: Float64Array | None = field(default=None, repr=False)
+    downdate_form: DowndateForm = "complement"
     # Derived in __post_init__ from the fields above, never passed in.
     weights_raw: Float64Array = field(init=False, repr=False)
     intercept_deg: float = field(init=False)
@@ -171,6 +146,8 @@ class RidgeModel:
             basis = _readonly(self.downdate_basis, np.float64)
             if basis.ndim != 2 or basis.shape[0] != p[0] or self.downdate_weights_z is None:
                 raise RidgeInputError("downdate needs a features x r basis and the full weights")
+            if self.downdate_form not in ("complement", "inverse_factor"):
+                raise RidgeInputError(f"unknown downdate form {self.downdate_form!r}")
             object.__setattr__(self, "downdate_basis", basis)
             object.__setattr__(
                 self, "downdate_weights_z", _readonly(self.downdate_weights_z, np.float64)
@@ -212,10 +189,11 @@ class RidgeModel:
         get weight 0, so the feature layout (and the run-time dot product) stays the same.
 
         With M = (Z^T Z + lam I)^-1 and R the removed set, the refit weights on the kept set K
-        are w_K - M_KR M_RR^-1 w_R (block inverse); with M = (I - B B^T)/lam that is
-        w_K + B_K B_R^T (I - B_R B_R^T)^-1 w_R, costing O(|R| r (|R| + p)). I - B_R B_R^T equals
-        lam M_RR, whose conditioning is about (largest eigenvalue + lam) / lam: fine for the
-        lambdas CV picks, a few digits lost for lambda << 1.
+        are w_K - M_KR M_RR^-1 w_R (block inverse), costing O(|R| r (|R| + p)). With
+        M = (I - B B^T)/lam that is w_K + B_K B_R^T (I - B_R B_R^T)^-1 w_R, where
+        I - B_R B_R^T = lam M_RR is formed by a subtraction (a few digits lost for lambda << 1);
+        with M = B B^T it is w_K - B_K B_R^T (B_R B_R^T)^-1 w_R. M_RR's conditioning is about
+        (largest eigenvalue + lam) / lam either way.
         """
         keep = np.asarray(keep_mask, dtype=np.bool_)
         if keep.shape != (self.n_features,):
@@ -228,9 +206,10 @@ class RidgeModel:
             w = w_full.copy()
         else:
             b_r = basis[removed]
-            gram_r = np.eye(removed.size) - b_r @ b_r.T
-            t = sla.cho_solve(sla.cho_factor(gram_r, check_finite=False), w_full[removed])
-            w = w_full + basis @ (b_r.T @ t)
+            complement = self.downdate_form == "complement"
+            m_rr = np.eye(removed.size) - b_r @ b_r.T if complement else b_r @ b_r.T
+            t = sla.cho_solve(sla.cho_factor(m_rr, check_finite=False), w_full[removed])
+            w = w_full + basis @ (b_r.T @ t) if complement else w_full - basis @ (b_r.T @ t)
         w[~keep] = 0.0
         return replace(self, weights_z=w, kept=keep)
 
@@ -261,10 +240,13 @@ class RidgeModel:
                 out["cv_loo_mse_deg2"] = np.array(self.cv.loo_mse_deg2)
             if self.cv.block_mse_deg2 is not None:
                 out["cv_block_mse_deg2"] = np.array(self.cv.block_mse_deg2)
+            if self.cv.stride != 1:  # arrays without it (older files) read back as stride 1
+                out["cv_stride"] = np.asarray(self.cv.stride)
         if include_downdate and self.downdate_basis is not None:
             assert self.downdate_weights_z is not None
             out["downdate_basis"] = np.array(self.downdate_basis)
             out["downdate_weights_z"] = np.array(self.downdate_weights_z)
+            out["downdate_form"] = np.asarray(self.downdate_form)
         return out
 
     @classmethod
@@ -287,6 +269,7 @@ class RidgeModel:
                     gcv_mse_deg2=np.asarray(arrays["cv_gcv_mse_deg2"], dtype=np.float64),
                     block_mse_deg2=None if block is None else np.asarray(block, np.float64),
                     criterion=cast(Criterion, str(arrays["cv_criterion"])),
+                    stride=int(arrays.get("cv_stride", 1)),
                 )
             model = cls(
                 lam=float(arrays["lam"]),
@@ -301,6 +284,7 @@ class RidgeModel:
                 cv=cv,
                 downdate_basis=arrays.get("downdate_basis"),
                 downdate_weights_z=arrays.get("downdate_weights_z"),
+                downdate_form=cast(DowndateForm, str(arrays.get("downdate_form", "complement"))),
             )
         except KeyError as err:
             raise RidgeInputError(f"model arrays lack {err.args[0]!r}") from err
@@ -336,189 +320,35 @@ def _validated(X: npt.ArrayLike, y: npt.ArrayLike) -> tuple[Float64Array, Float6
     return Xa, ya
 
 
-@dataclass(frozen=True, eq=False)
-class _Spectrum:
-    """The one factorization that serves every lambda: H(lam) = 1/n + R diag(phi(lam)) R^T.
+def _cholesky_fit(
+    Z: Float64Array, t: Float64Array, lam: float, kernel: bool, keep_downdate: bool
+) -> tuple[Float64Array, Float64Array | None, DowndateForm]:
+    """z-space weights at a fixed lambda: one Cholesky of the smaller regularized Gram matrix.
 
-    Primal (Gram G = Z^T Z = V diag(s2) V^T): rows R = Z V, phi = 1/(s2 + lam), proj = V^T Z^T t.
-    Kernel (K = Z Z^T = U diag(s2) U^T): rows R = U, phi = s2/(s2 + lam), proj = U^T t.
-    In both, the in-sample fit is R (phi * proj) and the leverages are (R * R) phi + 1/n.
+    With ``keep_downdate`` also the downdate factor, from the same Cholesky (no
+    eigendecomposition): primal, B = C^-T (C C^T = Z^T Z + lam I, one triangular inverse,
+    about a third of a Gram product's flops at 2000 features), so that M = B B^T; kernel,
+    B = Z^T L^-T (L L^T = Z Z^T + lam I), so that M = (I - Z^T (Z Z^T + lam I)^-1 Z) / lam =
+    (I - B B^T) / lam, features x frames.
     """
-
-    kernel: bool
-    s2: Float64Array
-    vectors: Float64Array  # V (primal) or U (kernel)
-    rows: Float64Array  # Z V (primal) or U (kernel), frames x r
-    proj: Float64Array
-    Z: Float64Array
-
-    @classmethod
-    def of(cls, Z: Float64Array, t: Float64Array, kernel: bool) -> _Spectrum:
-        # The Gram product is symmetric; handing LAPACK its transpose (an F-ordered view of the
-        # same buffer) with overwrite_a avoids a copy of a matrix that can be 32 MB.
-        gram = Z @ Z.T if kernel else Z.T @ Z
-        s2, vectors = sla.eigh(
-            gram.T, lower=True, overwrite_a=True, check_finite=False, driver=_EIGH_DRIVER
-        )
-        s2 = np.maximum(s2, 0.0)  # rounding can leave tiny negative eigenvalues
-        if kernel:
-            return cls(True, s2, vectors, vectors, vectors.T @ t, Z)
-        return cls(False, s2, vectors, Z @ vectors, vectors.T @ (Z.T @ t), Z)
-
-    def phi(self, lams: Float64Array) -> Float64Array:
-        """r x L filter factors for a batch of lambdas."""
-        denom = self.s2[:, None] + lams[None, :]
-        return (self.s2[:, None] / denom) if self.kernel else (1.0 / denom)
-
-    def weights(self, lam: float) -> Float64Array:
-        """z-space weights (Z^T Z + lam I)^-1 Z^T t at one lambda."""
-        if self.kernel:
-            return self.Z.T @ (self.vectors @ (self.proj / (self.s2 + lam)))
-        return self.vectors @ (self.proj / (self.s2 + lam))
-
-    def downdate_basis(self, lam: float) -> Float64Array:
-        """B with (Z^T Z + lam I)^-1 = (I - B B^T) / lam, features x r."""
-        if self.kernel:
-            return self.Z.T @ (self.vectors / np.sqrt(self.s2 + lam))
-        return self.vectors * np.sqrt(self.s2 / (self.s2 + lam))
-
-
-def _blocks(n: int, block_frames: int, gap_frames: int) -> list[tuple[slice, slice]]:
-    """(left-out span, scored span inside it) for each contiguous block of frames."""
-    out = []
-    for start in range(0, n, block_frames):
-        stop = min(n, start + block_frames)
-        lo, hi = max(0, start - gap_frames), min(n, stop + gap_frames)
-        if hi - lo >= n - 1:
-            raise RidgeInputError(
-                f"block CV leaves too few frames to train: {n} frames, block {block_frames}, "
-                f"gap {gap_frames}"
-            )
-        out.append((slice(lo, hi), slice(start - lo, stop - lo)))
-    return out
-
-
-def _cv_curve(
-    spec: _Spectrum,
-    t: Float64Array,
-    lams: Float64Array,
-    criterion: Criterion,
-    block_frames: int,
-    gap_frames: int,
-    angle_var: float,
-) -> CVCurve:
-    """LOO, GCV and optionally block CV for every lambda, from the spectrum alone."""
-    n = t.shape[0]
-    phi = spec.phi(lams)
-    resid = t[:, None] - spec.rows @ (spec.proj[:, None] * phi)
-    block = None
-    if criterion == "block":
-        # Leaving out a set S: its held-out residuals are (I - H_SS)^-1 r_S (exact for any
-        # quadratic penalty); only the scored part of S (the block without its gaps) counts.
-        sq = np.zeros(lams.size)
-        for span, scored in _blocks(n, block_frames, gap_frames):
-            rs = spec.rows[span]
-            h_ss = (rs[None, :, :] * phi.T[:, None, :]) @ rs.T + 1.0 / n
-            eye = np.eye(rs.shape[0])
-            e = np.linalg.solve(eye[None] - h_ss, resid[span].T[:, :, None])[:, scored, 0]
-            sq += np.sum(e * e, axis=1)
-        block = sq / n * angle_var
-    lev = (spec.rows * spec.rows) @ phi + 1.0 / n
-    with np.errstate(divide="ignore", invalid="ignore"):
-        loo_res = np.where(lev < 1.0, resid / (1.0 - lev), np.inf)
-    loo = np.mean(loo_res * loo_res, axis=0) * angle_var
-    gcv = np.mean(resid * resid, axis=0) / (1.0 - np.mean(lev, axis=0)) ** 2 * angle_var
-    return CVCurve(lams, loo, gcv, block, criterion)
-
-
-def _gcv_tridiagonal(
-    Z: Float64Array, t: Float64Array, kernel: bool, lams: Float64Array, angle_var: float
-) -> tuple[CVCurve, Callable[[float], Float64Array]]:
-    """Exact GCV for every lambda from one tridiagonal reduction, without eigenvectors.
-
-    GCV needs only the residual norm and tr(H). Reflect the right-hand side s (Z^T t primal,
-    t kernel) onto e1 with a Householder P0, and reduce P0 A P0 (A the smaller Gram matrix) to
-    T = Q^T P0 A P0 Q with LAPACK's lower-triangle sytrd, whose Q leaves e1 alone. Then
-    (A + lam I)^-1 s = sigma beta P0 Q x with x = (T + lam I)^-1 e1: one O(m) tridiagonal solve
-    per lambda gives the residual norm, the eigenvalues of T (no vectors, O(m^2)) give tr(H).
-    This skips the eigenvectors and the Z V product that leave-one-out needs, which is most of
-    an eigendecomposition's time at the paper's 3000 x 2000.
-    """
-    n = t.shape[0]
-    gram = Z @ Z.T if kernel else Z.T @ Z
-    s = t if kernel else Z.T @ t
-    m = s.shape[0]
-    beta = float(np.linalg.norm(s))
-    a = gram.T  # F-ordered view of the symmetric product: LAPACK works on it in place
-    sigma, gamma, v = 1.0, 0.0, np.zeros(m)
-    if beta > 0.0:
-        sign = 1.0 if s[0] >= 0.0 else -1.0
-        sigma = -sign  # P0 s = sigma beta e1
-        v = s.copy()
-        v[0] += sign * beta
-        gamma = 2.0 / float(v @ v)
-        u = gamma * (a @ v)
-        # P0 A P0 = A - v w^T - w v^T with w = u - (gamma v.u / 2) v, on the lower triangle.
-        a = blas.dsyr2(-1.0, v, u - 0.5 * gamma * float(v @ u) * v, lower=1, a=a, overwrite_a=1)
-    lwork = int(lapack.dsytrd_lwork(m, lower=1)[0])
-    c, d, e, tau, info = lapack.dsytrd(a, lower=1, lwork=lwork, overwrite_a=1)
-    if info != 0:
-        raise np.linalg.LinAlgError(f"tridiagonal reduction failed (info={info})")
-    s2 = np.maximum(sla.eigvalsh_tridiagonal(d, e, lapack_driver="sterf", check_finite=False), 0)
-    e1 = np.zeros((m, 1))
-    e1[0] = 1.0
-
-    def solve(lam: float) -> Float64Array:
-        if m == 1:  # the LAPACK wrapper rejects an empty off-diagonal
-            return np.array([1.0 / (float(d[0]) + lam)])
-        x: Float64Array
-        _, _, x, info = lapack.dptsv(d + lam, e, e1)
-        if info != 0:
-            raise np.linalg.LinAlgError(f"T + lam I is not positive definite (info={info})")
-        return x[:, 0]
-
-    t_sq = float(t @ t)
-    gcv = np.empty(lams.size)
-    for k, lam in enumerate(lams):
-        x = solve(float(lam))
-        if kernel:  # t - K (K + lam)^-1 t = lam (K + lam)^-1 t
-            rss = (lam * beta) ** 2 * float(x @ x)
-        else:  # |t - Z w|^2 = |t|^2 - s.w - lam |w|^2
-            rss = max(0.0, t_sq - beta**2 * (x[0] + lam * float(x @ x)))
-        dof = 1.0 + float(np.sum(s2 / (s2 + lam)))
-        gcv[k] = rss / n / (1.0 - dof / n) ** 2 * angle_var
-
-    def weights(lam: float) -> Float64Array:
-        y = sigma * beta * solve(lam)
-        for i in range(m - 2, -1, -1):  # Q = H(0) ... H(m-2); H(i) has v = (0.., 1, c[i+2:, i])
-            tail = c[i + 2 :, i]
-            coef = tau[i] * (y[i + 1] + tail @ y[i + 2 :])
-            y[i + 1] -= coef
-            y[i + 2 :] -= coef * tail
-        y -= gamma * float(v @ y) * v
-        return Z.T @ y if kernel else y
-
-    return CVCurve(lams, None, gcv, None, "gcv"), weights
-
-
-def _cholesky_weights(Z: Float64Array, t: Float64Array, lam: float, kernel: bool) -> Float64Array:
-    """z-space weights at a fixed lambda: one Cholesky of the smaller regularized Gram matrix."""
     gram = Z @ Z.T if kernel else Z.T @ Z
     gram.flat[:: gram.shape[0] + 1] += lam
+    # The transpose is an F-ordered view of the symmetric product: factored in place, no copy.
     factor = sla.cho_factor(gram.T, lower=True, overwrite_a=True, check_finite=False)
     if kernel:
         alpha: Float64Array = sla.cho_solve(factor, t, check_finite=False)
-        return Z.T @ alpha
+        if not keep_downdate:
+            return Z.T @ alpha, None, "complement"
+        l_inv_z = sla.solve_triangular(factor[0], Z, lower=True, check_finite=False)
+        return Z.T @ alpha, l_inv_z.T, "complement"
     w: Float64Array = sla.cho_solve(factor, Z.T @ t, check_finite=False)
-    return w
-
-
-def _grid(lam_grid: npt.ArrayLike | None) -> Float64Array:
-    """The lambdas to try, sorted and unique."""
-    grid = default_lambda_grid() if lam_grid is None else np.asarray(lam_grid, np.float64)
-    if grid.ndim != 1 or grid.size < 1 or not np.all((grid > 0) & np.isfinite(grid)):
-        raise RidgeInputError("lam_grid must be a 1-D array of positive finite lambdas")
-    return np.unique(grid)
+    if not keep_downdate:
+        return w, None, "inverse_factor"
+    inverse, info = lapack.dtrtri(factor[0], lower=1, overwrite_c=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"triangular inverse failed (info={info})")
+    # dtrtri leaves the strict upper triangle as it was (the Gram product's): clear it.
+    return w, np.tril(inverse).T, "inverse_factor"
 
 
 def fit_ridge(
@@ -532,6 +362,7 @@ def fit_ridge(
     block_frames: int = 63,
     gap_frames: int = 0,
     keep_downdate: bool = False,
+    select_frames: int | None = DEFAULT_SELECT_FRAMES,
 ) -> RidgeModel:
     """Fit the angle (degrees, frames) on the features (frames x features), as the paper does.
 
@@ -543,11 +374,21 @@ def fit_ridge(
     ``gap_frames`` also withheld on each side). ``solver="auto"`` picks primal when there are no
     more varying features than frames, else kernel; both give the same weights.
 
-    A fixed lambda costs one Gram product and one Cholesky. ``"auto"`` with ``"loo"`` or
-    ``"block"``, and ``keep_downdate``, cost an eigendecomposition of the smaller Gram matrix
-    instead (plus, in primal form, the product Z V for the leverages) and report all curves;
-    ``"gcv"`` without ``keep_downdate`` costs one tridiagonal reduction and reports only the GCV
-    curve. The downdate factor is features x r (r = the smaller dimension).
+    ``select_frames``: with at least twice this many frames, ``"auto"`` scores the grid on
+    every k-th frame (k = frames // select_frames; ``block_frames`` and ``gap_frames`` still
+    count frames of the full stream), each lambda at its equivalent on the subsample
+    (ridge_cv.select_on_subsample), then fits all frames at the chosen lambda; ``None`` scores
+    on all frames. ``cv.stride`` records k.
+
+    A fixed lambda costs one Gram product and one Cholesky, and ``keep_downdate`` adds one
+    triangular inverse (primal) or triangular solve (kernel) on top. ``"auto"`` on a subsample
+    adds the eigendecomposition of the subsample's frames x frames kernel (at most
+    2 * select_frames frames) and reports all curves. ``"auto"`` on all frames costs an
+    eigendecomposition of the smaller Gram matrix instead (plus, in primal form, the product
+    Z V for the leverages) and reports all curves, except ``"gcv"`` without ``keep_downdate``:
+    one tridiagonal reduction, the GCV curve only. The downdate factor is features x r (r =
+    the varying features for a primal fit, or the smaller dimension after an eigendecomposition
+    or a kernel fit).
     """
     Xa, ya = _validated(X, y)
     n, p = Xa.shape
@@ -563,6 +404,9 @@ def fit_ridge(
         raise RidgeInputError(f"criterion must be 'loo', 'gcv' or 'block', got {criterion!r}")
     if block_frames < 1 or gap_frames < 0:
         raise RidgeInputError("block_frames must be >= 1 and gap_frames >= 0")
+    integer = isinstance(select_frames, int) and not isinstance(select_frames, bool)
+    if select_frames is not None and not (integer and select_frames >= 3):
+        raise RidgeInputError(f"select_frames must be None or an int >= 3, not {select_frames!r}")
     if auto and n < 3:
         raise RidgeInputError("choosing lambda by cross-validation needs at least 3 frames")
 
@@ -585,27 +429,34 @@ def fit_ridge(
     q = Zv.shape[1]
     kernel = q > n if solver == "auto" else solver == "kernel"
     cv = None
-    basis = None
-    if auto and criterion == "gcv" and not keep_downdate:
-        grid = _grid(lam_grid)
-        cv, weights_at = _gcv_tridiagonal(Zv, t, kernel, grid, angle_std**2)
+    factor: Float64Array | None = None
+    form: DowndateForm = "complement"
+    stride = selection_stride(n, select_frames) if auto else 1
+    if auto and stride > 1:
+        cv = select_on_subsample(
+            Zv, t, lambda_grid(lam_grid), criterion, block_frames, gap_frames, angle_std**2, stride
+        )
+        lam_value = float(cv.lambdas[cv.best_index])
+        w_v, factor, form = _cholesky_fit(Zv, t, lam_value, kernel, keep_downdate)
+    elif auto and criterion == "gcv" and not keep_downdate:
+        cv, weights_at = gcv_tridiagonal(Zv, t, kernel, lambda_grid(lam_grid), angle_std**2)
         lam_value = float(cv.lambdas[cv.best_index])
         w_v = weights_at(lam_value)
-    elif auto or keep_downdate:
-        spec = _Spectrum.of(Zv, t, kernel)
-        if auto:
-            grid = _grid(lam_grid)
-            cv = _cv_curve(spec, t, grid, criterion, block_frames, gap_frames, angle_std**2)
-            lam_value = float(cv.lambdas[cv.best_index])
-        else:
-            lam_value = float(lam)
+    elif auto:
+        spec = Spectrum.of(Zv, t, kernel)
+        grid = lambda_grid(lam_grid)
+        cv = cv_curve(spec, t, grid, criterion, block_frames, gap_frames, angle_std**2)
+        lam_value = float(cv.lambdas[cv.best_index])
         w_v = spec.weights(lam_value)
-        if keep_downdate:
-            basis = np.zeros((p, spec.s2.size))
-            basis[~constant] = spec.downdate_basis(lam_value)
+        if keep_downdate:  # the eigenvectors are there: the factor costs one product
+            factor = spec.downdate_basis(lam_value)
     else:
         lam_value = float(lam)
-        w_v = _cholesky_weights(Zv, t, lam_value, kernel)
+        w_v, factor, form = _cholesky_fit(Zv, t, lam_value, kernel, keep_downdate)
+    basis = factor
+    if factor is not None and constant.any():  # constant features: zero rows of the factor
+        basis = np.zeros((p, factor.shape[1]))
+        basis[~constant] = factor
 
     weights_z = np.zeros(p)
     weights_z[~constant] = w_v
@@ -622,4 +473,5 @@ def fit_ridge(
         cv=cv,
         downdate_basis=basis,
         downdate_weights_z=weights_z if keep_downdate else None,
+        downdate_form=form,
     )
