@@ -1,12 +1,13 @@
 """Ridge fit with lambda selection against a plain primal solve, on the same data, same run.
 
 The issue's target is ``fit_ridge(X, y, "auto")`` (grid and cross-validation included) in at most
-1.5x the time of the plainest primal solve: form X^T X + 10 I and solve it. The default "auto"
-scores the grid on every k-th frame once there are 800 frames or more (``select_frames``), then
-fits all frames by one Cholesky; timed against the same baseline in the same run are also the
-exact all-frames route (``select_frames=None``: eigendecomposition, or for GCV one tridiagonal
-reduction), block CV, the fixed-lambda fit, and both with ``keep_downdate=True`` (what the
-calibration fits, so that lost points can be dropped exactly).
+1.5x the time of the plainest primal solve: form X^T X + 10 I and solve it. Timed against the
+same baseline in the same run: the default "auto" (every frame scores: one eigendecomposition),
+GCV (one tridiagonal reduction), the opt-in subsample route (``select_frames=400``: the grid
+scored on every k-th frame, then one Cholesky on all frames; unfaithful, see ``--selection``),
+the fixed-lambda fit, and each with ``keep_downdate=True`` (what the calibration fits, so that
+lost points can be dropped exactly), with the fixed-lambda downdate fit as it was before (an
+eigendecomposition) beside its replacement (one Cholesky and one triangular inverse).
 
 Times are medians of interleaved repeats, so load from other processes hits all sides alike; the
 result is the ratio, never an absolute time. The baseline gets the same raw X and skips the
@@ -37,11 +38,13 @@ import numpy.typing as npt
 import scipy.linalg as sla
 
 from firmware_py.estimation.ridge import Criterion, RidgeModel, fit_ridge
+from firmware_py.estimation.ridge_cv import Spectrum, selection_stride
 
 Arr = npt.NDArray[np.float64]
 SHAPES = ((3000, 2000), (400, 2000))
 KINDS = ("random", "realistic")
 TARGET_RATIO = 1.5
+SELECT_FRAMES = 400  # the opt-in subsample route: 400-799 frames select lambda
 
 
 def random_data(n: int, p: int, rng: np.random.Generator) -> tuple[Arr, Arr]:
@@ -92,22 +95,38 @@ def plain_solve(X: Arr, y: Arr) -> Arr:
     return np.asarray(np.linalg.solve(gram, X.T @ y), dtype=np.float64)
 
 
+def eigen_downdate(X: Arr, y: Arr, lam: float = 10.0) -> tuple[Arr, Arr]:
+    """The fixed-lambda downdate fit as it was before: an eigendecomposition for the factor.
+
+    Standardize as fit_ridge does, eigendecompose the smaller Gram matrix, weights and the
+    complement basis from the spectrum. Timed against its replacement (one Cholesky and one
+    triangular inverse, ``fit_ridge(X, y, 10.0, keep_downdate=True)``).
+    """
+    Z = X - X.mean(axis=0)
+    Z /= np.sqrt(np.einsum("ij,ij->j", Z, Z) / len(Z))
+    t = (y - y.mean()) / y.std()
+    spec = Spectrum.of(Z, t, kernel=Z.shape[1] > Z.shape[0])
+    return spec.weights(lam), spec.downdate_basis(lam)
+
+
 def _contenders(X: Arr, y: Arr) -> dict[str, Callable[[], object]]:
     """What is timed, all on the same X and y."""
+    sub = SELECT_FRAMES
     return {
         "plain_cholesky_s": lambda: plain_cholesky(X, y),
         "plain_solve_s": lambda: plain_solve(X, y),
         "fit_lam10_s": lambda: fit_ridge(X, y, 10.0),
         "fit_auto_s": lambda: fit_ridge(X, y, "auto"),
-        "fit_auto_block_s": lambda: fit_ridge(X, y, "auto", criterion="block"),
-        "fit_auto_all_frames_s": lambda: fit_ridge(X, y, "auto", select_frames=None),
-        "fit_auto_gcv_all_frames_s": lambda: fit_ridge(
-            X, y, "auto", criterion="gcv", select_frames=None
+        "fit_auto_gcv_s": lambda: fit_ridge(X, y, "auto", criterion="gcv"),
+        "fit_auto_subsample_s": lambda: fit_ridge(X, y, "auto", select_frames=sub),
+        "fit_auto_subsample_block_s": lambda: fit_ridge(
+            X, y, "auto", criterion="block", select_frames=sub
         ),
         "fit_lam10_downdate_s": lambda: fit_ridge(X, y, 10.0, keep_downdate=True),
+        "eigen_lam10_downdate_s": lambda: eigen_downdate(X, y),
         "fit_auto_downdate_s": lambda: fit_ridge(X, y, "auto", keep_downdate=True),
-        "fit_auto_all_frames_downdate_s": lambda: fit_ridge(
-            X, y, "auto", select_frames=None, keep_downdate=True
+        "fit_auto_subsample_downdate_s": lambda: fit_ridge(
+            X, y, "auto", select_frames=sub, keep_downdate=True
         ),
     }
 
@@ -123,16 +142,17 @@ def _median_times(fns: dict[str, Callable[[], object]], repeats: int) -> dict[st
     return {k: float(np.median(v)) for k, v in times.items()}
 
 
-# (column, key in the case dict, header): the ratios the table prints, auto first.
+# (column, key in the case dict, header): the ratios the table prints, the default auto first.
 RATIOS = (
     ("ratio_auto", "fit_auto_s", "auto"),
-    ("ratio_auto_block", "fit_auto_block_s", "block"),
-    ("ratio_auto_all_frames", "fit_auto_all_frames_s", "auto all"),
-    ("ratio_auto_gcv", "fit_auto_gcv_all_frames_s", "gcv all"),
+    ("ratio_auto_gcv", "fit_auto_gcv_s", "gcv"),
+    ("ratio_auto_subsample", "fit_auto_subsample_s", "sub"),
+    ("ratio_auto_subsample_block", "fit_auto_subsample_block_s", "subblock"),
     ("ratio_lam10", "fit_lam10_s", "lam 10"),
     ("ratio_lam10_downdate", "fit_lam10_downdate_s", "10+dd"),
+    ("ratio_eigen_lam10_downdate", "eigen_lam10_downdate_s", "10+dd old"),
     ("ratio_auto_downdate", "fit_auto_downdate_s", "auto+dd"),
-    ("ratio_auto_all_frames_downdate", "fit_auto_all_frames_downdate_s", "all+dd"),
+    ("ratio_auto_subsample_downdate", "fit_auto_subsample_downdate_s", "sub+dd"),
 )
 
 
@@ -150,7 +170,7 @@ def run(
         for kind in kinds:
             X, y = makers[kind](n, p, np.random.default_rng(seed))
             model = fit_ridge(X, y, "auto")  # warm-up, and the facts for the table
-            exact = fit_ridge(X, y, "auto", select_frames=None)
+            sub = fit_ridge(X, y, "auto", select_frames=SELECT_FRAMES)
             t = _median_times(_contenders(X, y), repeats)
             baseline = min(t["plain_cholesky_s"], t["plain_solve_s"])
             ratios = {column: t[key] / baseline for column, key, _ in RATIOS}
@@ -160,9 +180,10 @@ def run(
                 "baseline_s": baseline,
                 "solver": model.solver,
                 "lam_auto": model.lam,
-                "lam_auto_all_frames": exact.lam,
-                "stride": 1 if model.cv is None else model.cv.stride,
+                "lam_auto_subsample": sub.lam,
+                "stride": 1 if sub.cv is None else sub.cv.stride,
                 "meets_target": ratios["ratio_auto"] <= TARGET_RATIO,
+                "subsample_meets_target": ratios["ratio_auto_subsample"] <= TARGET_RATIO,
             }
     return {
         "cases": cases,
@@ -178,15 +199,18 @@ def report(result: dict[str, Any]) -> None:
     head = f"{'case':<20} {'solver':<7} {'base s':>6} " + " ".join(
         f"{label:>8}" for _, _, label in RATIOS
     )
-    head += f" {'k':>2} {'lam*':>6} {'all:lam*':>8}"
-    print("each route / plain primal solve (dd: keep_downdate=True, all: select_frames=None)")
+    head += f" {'lam*':>6} {'k':>2} {'sub:lam*':>8}"
+    print(
+        "each route / plain primal solve; auto, gcv: all frames (the default); sub: "
+        f"select_frames={SELECT_FRAMES} (every k-th frame); dd: keep_downdate=True"
+    )
     print(head)
     print("-" * len(head))
     for name, c in result["cases"].items():
         print(
             f"{name:<20} {c['solver']:<7} {c['baseline_s']:>6.3f} "
             + " ".join(f"{c[column]:>7.2f}x" for column, _, _ in RATIOS)
-            + f" {c['stride']:>2} {c['lam_auto']:>6.3g} {c['lam_auto_all_frames']:>8.3g}"
+            + f" {c['lam_auto']:>6.3g} {c['stride']:>2} {c['lam_auto_subsample']:>8.3g}"
         )
     lo, hi = result["load_avg"]
     print(
@@ -299,7 +323,6 @@ def run_selection(quick: bool = False, seed: int = 0) -> dict[str, Any]:
     they are run at stride 3 to see whether the equivalence holds on real tissue motion.
     """
     from firmware_py.estimation.estimator import EstimatorConfig
-    from firmware_py.estimation.ridge_cv import selection_stride
     from firmware_py.estimation.tracking import TrackerConfig
     from sonojoint.simulation import simulated_session
 
@@ -311,7 +334,12 @@ def run_selection(quick: bool = False, seed: int = 0) -> dict[str, Any]:
     config = EstimatorConfig(tracker=dataclasses.replace(TrackerConfig(), max_corners=400))
     cal = _calibrate(session[:1], config)
     studies.append(
-        _study(f"simulated seed {seed}", cal, session[1:], selection_stride(len(cal.angles), 400))
+        _study(
+            f"simulated seed {seed}",
+            cal,
+            session[1:],
+            selection_stride(len(cal.angles), SELECT_FRAMES),
+        )
     )
     try:
         for split in (PASSIVE,) if quick else SPLITS:

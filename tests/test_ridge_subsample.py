@@ -184,3 +184,10 @@ def test_block_too_long_for_the_subsample_is_a_clear_error() -> None:
     X, y = make_data(61, 12)
     with pytest.raises(RidgeInputError, match="too few frames"):
         fit_ridge(X, y, "auto", criterion="block", block_frames=60, select_frames=20)
+
+
+def test_the_default_scores_every_frame_of_a_long_calibration() -> None:
+    """The subsample route is an opt-in: measured unfaithful (docs/ridge.md)."""
+    X, y = make_data(900, 4, seed=29)
+    model = fit_ridge(X, y, "auto", lam_grid=GRID)
+    assert model.cv is not None and model.cv.stride == 1

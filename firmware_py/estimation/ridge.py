@@ -8,12 +8,13 @@ and adds what a device needs:
   are no more features than frames, kernel (frames x frames, Z Z^T + lam I) otherwise. A short
   calibration clip (400 frames, 2000 features) then solves 400 x 400, not 2000 x 2000.
 - ``lam="auto"``: lambda from a log grid by cross-validation computed from one factorization,
-  no refit per lambda (ridge_cv.py). On a long calibration the grid is scored on every k-th
-  frame (at most ``2 * select_frames`` frames, each lambda at its equivalent on the subsample),
-  then ONE Cholesky fit on all frames at the chosen lambda: the whole fit stays near the cost
-  of a plain primal solve (bench/bench_ridge.py, docs/ridge.md). ``select_frames=None`` scores
-  on all frames, from an eigendecomposition of the full Gram matrix (or, for GCV alone, one
-  tridiagonal reduction).
+  no refit per lambda (ridge_cv.py): an eigendecomposition of the smaller Gram matrix (or, for
+  GCV alone, one tridiagonal reduction). ``select_frames=N`` instead scores the grid on every
+  k-th frame of a long calibration (between N and 2N frames, each lambda at its equivalent on
+  the subsample) and then makes ONE Cholesky fit on all frames: about 1.3x a plain primal
+  solve at 3000 x 2000 instead of 6x, but measured NOT faithful (it chose 15-100x larger
+  lambdas than all frames do on simulated calibrations, and the test RMSE doubled), so it is
+  not the default (docs/ridge.md).
 - The standardization folded into raw-unit weights and an intercept, so that run time is one dot
   product, and a model that is plain arrays (the model file is data, never pickle).
 - An exact downdate for lost points: the model refit without some features, from a stored factor
@@ -58,7 +59,6 @@ from .ridge_cv import (
 
 __all__ = [
     "DEFAULT_LAMBDA",
-    "DEFAULT_SELECT_FRAMES",
     "CVCurve",
     "Criterion",
     "DowndateForm",
@@ -76,11 +76,6 @@ DowndateForm: TypeAlias = Literal["complement", "inverse_factor"]
 
 DEFAULT_LAMBDA = 10.0
 """The paper's lambda, on z-scored features and angle."""
-
-DEFAULT_SELECT_FRAMES = 400
-"""``lam="auto"`` scores lambda on every k-th frame once a calibration has twice this many:
-400-799 frames, whose kernel eigendecomposition costs a few percent of a 2000-feature primal
-solve (docs/ridge.md has the faithfulness and timing figures that chose it)."""
 
 # A column whose standard deviation is below this fraction of its mean is constant: its
 # z-score would be rounding noise blown up to unit variance, so it gets weight 0 instead.
@@ -347,8 +342,11 @@ def _cholesky_fit(
     inverse, info = lapack.dtrtri(factor[0], lower=1, overwrite_c=1)
     if info != 0:
         raise np.linalg.LinAlgError(f"triangular inverse failed (info={info})")
-    # dtrtri leaves the strict upper triangle as it was (the Gram product's): clear it.
-    return w, np.tril(inverse).T, "inverse_factor"
+    # dtrtri leaves the strict upper triangle as it was (the Gram product's): clear it in place,
+    # column by column of the F-ordered result (np.tril would build a second 32 MB array).
+    for j in range(1, inverse.shape[1]):
+        inverse[:j, j] = 0.0
+    return w, inverse.T, "inverse_factor"
 
 
 def fit_ridge(
@@ -362,7 +360,7 @@ def fit_ridge(
     block_frames: int = 63,
     gap_frames: int = 0,
     keep_downdate: bool = False,
-    select_frames: int | None = DEFAULT_SELECT_FRAMES,
+    select_frames: int | None = None,
 ) -> RidgeModel:
     """Fit the angle (degrees, frames) on the features (frames x features), as the paper does.
 
@@ -374,11 +372,13 @@ def fit_ridge(
     ``gap_frames`` also withheld on each side). ``solver="auto"`` picks primal when there are no
     more varying features than frames, else kernel; both give the same weights.
 
-    ``select_frames``: with at least twice this many frames, ``"auto"`` scores the grid on
-    every k-th frame (k = frames // select_frames; ``block_frames`` and ``gap_frames`` still
-    count frames of the full stream), each lambda at its equivalent on the subsample
-    (ridge_cv.select_on_subsample), then fits all frames at the chosen lambda; ``None`` scores
-    on all frames. ``cv.stride`` records k.
+    ``select_frames`` (default None: every frame scores): with at least twice this many frames,
+    ``"auto"`` scores the grid on every k-th frame (k = frames // select_frames;
+    ``block_frames`` and ``gap_frames`` still count frames of the full stream), each lambda at
+    its equivalent on the subsample (ridge_cv.select_on_subsample), then fits all frames at the
+    chosen lambda; ``cv.stride`` records k. Much cheaper on long calibrations, but the subsample
+    has fewer frames than features where all frames have more, and it then prefers far more
+    regularization: measured unfaithful (docs/ridge.md), so opt in knowingly.
 
     A fixed lambda costs one Gram product and one Cholesky, and ``keep_downdate`` adds one
     triangular inverse (primal) or triangular solve (kernel) on top. ``"auto"`` on a subsample

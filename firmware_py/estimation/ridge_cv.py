@@ -16,8 +16,13 @@ subsample sees the same motion, and its frames x frames kernel is small (a few h
 so its eigendecomposition costs a fraction of the Gram product. The ridge data term is a sum
 over frames, so a penalty ``lam`` on all n frames corresponds to ``lam * n_s / n`` on the n_s
 frames of the subsample: each grid lambda (a full-data penalty) is scored at that equivalent,
-and the fit on all frames then uses the chosen grid lambda itself. How faithful that is on real
-and simulated calibrations is measured in docs/ridge.md.
+and the fit on all frames then uses the chosen grid lambda itself.
+
+That equivalence holds for duplicated frames, not for these ones: measured on simulated
+calibrations (1512 frames x 712 features, every 3rd frame), the subsample chose lambdas 15-100x
+larger than all frames did and its models' test RMSE was 1.4-2.1x worse; unscaled (lam_s used
+as is) it was still worse. Its frames are fewer than the features where all frames are more,
+a different regime (docs/ridge.md). So it is an opt-in (``select_frames``), not the default.
 """
 
 from __future__ import annotations
@@ -40,6 +45,8 @@ Criterion: TypeAlias = Literal["loo", "gcv", "block"]
 # about 1.0 s, MRRR "evr" 1.1-1.2 s). Its deflation would pay off on numerically low-rank data,
 # but tracked points carry sub-pixel noise, so their spectrum has a full-rank tail: no gain seen.
 _EIGH_DRIVER = "evd"
+# Block CV batches its blocks up to this many floats in one temporary (32 MB).
+_BLOCK_BATCH_FLOATS = 1 << 22
 
 
 class RidgeInputError(InputError, ValueError):
@@ -182,13 +189,22 @@ def cv_curve(
     if criterion == "block":
         # Leaving out a set S: its held-out residuals are (I - H_SS)^-1 r_S (exact for any
         # quadratic penalty); only the scored part of S (the block without its gaps) counts.
-        sq = np.zeros(lams.size)
+        # Blocks of one shape (length, scored part) are solved as a batch, as many at a time
+        # as keep the (lambdas, blocks, length, r) temporary under _BLOCK_BATCH_FLOATS.
+        shapes: dict[tuple[int, int, int], list[int]] = {}
         for span, scored in check_blocks(n, block_frames, gap_frames):
-            rs = spec.rows[span]
-            h_ss = (rs[None, :, :] * phi.T[:, None, :]) @ rs.T + 1.0 / n
-            eye = np.eye(rs.shape[0])
-            e = np.linalg.solve(eye[None] - h_ss, resid[span].T[:, :, None])[:, scored, 0]
-            sq += np.sum(e * e, axis=1)
+            key = (span.stop - span.start, scored.start, scored.stop)
+            shapes.setdefault(key, []).append(span.start)
+        sq = np.zeros(lams.size)
+        for (m, lo, hi), starts in shapes.items():
+            step = max(1, _BLOCK_BATCH_FLOATS // (lams.size * m * spec.rows.shape[1]))
+            for first in range(0, len(starts), step):
+                idx = np.asarray(starts[first : first + step])[:, None] + np.arange(m)
+                rs = spec.rows[idx]  # (blocks, m, r)
+                h_ss = (rs[None] * phi.T[:, None, None, :]) @ rs.transpose(0, 2, 1)[None]
+                rhs = resid[idx].transpose(2, 0, 1)[..., None]  # (lambdas, blocks, m, 1)
+                e = np.linalg.solve(np.eye(m) - (h_ss + 1.0 / n), rhs)[..., lo:hi, 0]
+                sq += np.sum(e * e, axis=(1, 2))
         block = sq / n * angle_var
     lev = (spec.rows * spec.rows) @ phi + 1.0 / n
     with np.errstate(divide="ignore", invalid="ignore"):
