@@ -152,6 +152,9 @@ def test_arrays_keep_stride_and_form_and_read_older_ones() -> None:
     X, y = make_data(61, 12, seed=28)
     model = fit_ridge(X, y, "auto", lam_grid=GRID, select_frames=20, keep_downdate=True)
     arrays = model.to_arrays()
+    # Not under the old name: a reader from before the inverse factor must not take it for a
+    # complement basis (it finds no factor and keeps lost points frozen instead).
+    assert "downdate_basis" not in arrays and "downdate_inverse_factor" in arrays
     back = RidgeModel.from_arrays(arrays)
     assert back.cv is not None and back.cv.stride == 3
     assert back.downdate_form == "inverse_factor"
@@ -159,10 +162,11 @@ def test_arrays_keep_stride_and_form_and_read_older_ones() -> None:
     assert np.array_equal(
         back.without_features(keep).weights_z, model.without_features(keep).weights_z
     )
-    # Arrays written before the form and the stride existed: a complement basis, stride 1.
-    old = fit_ridge(X, y, "auto", lam_grid=GRID, select_frames=None, keep_downdate=True)
+    # Arrays as written before the inverse factor and the stride: a complement basis, stride 1.
+    old = fit_ridge(X, y, "auto", lam_grid=GRID, keep_downdate=True)
     assert old.downdate_form == "complement"
-    older = {k: v for k, v in old.to_arrays().items() if k not in ("downdate_form", "cv_stride")}
+    older = old.to_arrays()
+    assert "downdate_basis" in older and "cv_stride" not in older
     read = RidgeModel.from_arrays(older)
     assert read.downdate_form == "complement" and read.cv is not None and read.cv.stride == 1
     assert np.allclose(

@@ -77,6 +77,11 @@ DowndateForm: TypeAlias = Literal["complement", "inverse_factor"]
 DEFAULT_LAMBDA = 10.0
 """The paper's lambda, on z-scored features and angle."""
 
+# The array name of each downdate form in ``to_arrays`` (older model files hold the first only).
+_DOWNDATE_KEYS: dict[DowndateForm, str] = {
+    "complement": "downdate_basis",
+    "inverse_factor": "downdate_inverse_factor",
+}
 # A column whose standard deviation is below this fraction of its mean is constant: its
 # z-score would be rounding noise blown up to unit variance, so it gets weight 0 instead.
 _CONSTANT_RTOL = 1e-12
@@ -102,7 +107,8 @@ class RidgeModel:
     M = (Z^T Z + lam I)^-1: ``"complement"``, M = (I - B B^T) / lam (from an eigendecomposition,
     or the kernel Cholesky: r = frames); ``"inverse_factor"``, M = B B^T with B = C^-T the
     inverse of the primal Cholesky factor (r = features; no subtraction, so no digits lost at
-    small lambda). Model arrays without the form are the older ``"complement"``.
+    small lambda). ``to_arrays`` stores them as ``downdate_basis`` (complement, the only form
+    of older model files) and ``downdate_inverse_factor``.
     """
 
     lam: float
@@ -239,9 +245,11 @@ class RidgeModel:
                 out["cv_stride"] = np.asarray(self.cv.stride)
         if include_downdate and self.downdate_basis is not None:
             assert self.downdate_weights_z is not None
-            out["downdate_basis"] = np.array(self.downdate_basis)
+            # Each form under its own name: a reader that predates the inverse factor finds no
+            # "downdate_basis" and keeps the lost points frozen, instead of misreading C^-T as
+            # a complement basis (which would give wrong weights).
+            out[_DOWNDATE_KEYS[self.downdate_form]] = np.array(self.downdate_basis)
             out["downdate_weights_z"] = np.array(self.downdate_weights_z)
-            out["downdate_form"] = np.asarray(self.downdate_form)
         return out
 
     @classmethod
@@ -253,6 +261,8 @@ class RidgeModel:
         """
         try:
             solver = str(arrays["solver"])
+            inverse = _DOWNDATE_KEYS["inverse_factor"] in arrays
+            form: DowndateForm = "inverse_factor" if inverse else "complement"
             if solver not in ("primal", "kernel"):
                 raise RidgeInputError(f"unknown solver {solver!r} in model arrays")
             cv = None
@@ -277,9 +287,9 @@ class RidgeModel:
                 kept=arrays["kept"],
                 solver=cast(Literal["primal", "kernel"], solver),
                 cv=cv,
-                downdate_basis=arrays.get("downdate_basis"),
+                downdate_basis=arrays.get(_DOWNDATE_KEYS[form]),
                 downdate_weights_z=arrays.get("downdate_weights_z"),
-                downdate_form=cast(DowndateForm, str(arrays.get("downdate_form", "complement"))),
+                downdate_form=form,
             )
         except KeyError as err:
             raise RidgeInputError(f"model arrays lack {err.args[0]!r}") from err
