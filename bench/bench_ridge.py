@@ -314,12 +314,14 @@ def _study(name: str, cal: _Calibration, tests: Sequence[Any], stride: int) -> d
     }
 
 
-def run_selection(quick: bool = False, seed: int = 0) -> dict[str, Any]:
+def run_selection(
+    quick: bool = False, seed: int = 0, real: bool = True, select_frames: int = SELECT_FRAMES
+) -> dict[str, Any]:
     """The faithfulness study: simulated stream protocol, then real clips (if present).
 
-    Simulated: 5 trials of 6 cycles at 256 px, 400 points, calibrate on trial 1 (about 1500
-    frames: stride 3 at the default select_frames) and estimate trials 2-5 causally. Real:
-    the calibrations are short (at most 394 frames), so the default never subsamples them;
+    Simulated: 5 trials of 6 cycles at 256 px, 400 points, calibrate on trial 1 (1512
+    frames: stride 3 at select_frames 400) and estimate trials 2-5 causally. Real: the
+    calibrations are short (at most 394 frames), so select_frames 400 never subsamples them;
     they are run at stride 3 to see whether the equivalence holds on real tissue motion.
     """
     from firmware_py.estimation.estimator import EstimatorConfig
@@ -338,11 +340,11 @@ def run_selection(quick: bool = False, seed: int = 0) -> dict[str, Any]:
             f"simulated seed {seed}",
             cal,
             session[1:],
-            selection_stride(len(cal.angles), SELECT_FRAMES),
+            selection_stride(len(cal.angles), select_frames),
         )
     )
     try:
-        for split in (PASSIVE,) if quick else SPLITS:
+        for split in ((PASSIVE,) if quick else SPLITS) if real else ():
             recordings = load_split(split, None)
             n_cal = len(split.calibrate)
             cal = _calibrate(recordings[:n_cal], EstimatorConfig())
@@ -383,10 +385,21 @@ def main(argv: Sequence[str] | None = None) -> None:
         "--quick", action="store_true", help="with --selection: 3 simulated trials, passive only"
     )
     parser.add_argument("--seed", type=int, default=0, help="simulator seed for --selection")
+    parser.add_argument(
+        "--no-real", action="store_true", help="with --selection: the simulated case only"
+    )
+    parser.add_argument(
+        "--select-frames",
+        type=int,
+        default=SELECT_FRAMES,
+        help=f"with --selection: select_frames of the simulated case ({SELECT_FRAMES})",
+    )
     parser.add_argument("--repeats", type=int, default=5, help="timing repeats (5)")
     args = parser.parse_args(argv)
     if args.selection:
-        report_selection(run_selection(args.quick, args.seed))
+        report_selection(
+            run_selection(args.quick, args.seed, not args.no_real, args.select_frames)
+        )
     else:
         report(run(repeats=args.repeats))
 

@@ -137,8 +137,8 @@ def test_downdate_after_subsample_selection_equals_refit(n: int, p: int) -> None
     assert np.all(reduced.weights_z[~keep] == 0.0)
 
 
-def test_inverse_factor_downdate_keeps_its_digits_at_small_lambda() -> None:
-    """M = B B^T is formed without the subtraction I - B B^T: exact even for lambda << 1."""
+def test_inverse_factor_downdate_is_exact_at_small_lambda() -> None:
+    """M_RR = B_R B_R^T, the primal factor's form, at a lambda far below the grid's."""
     X, y = make_realistic(200, 30, seed=27)
     model = fit_ridge(X, y, 1e-4, keep_downdate=True)
     assert model.downdate_form == "inverse_factor"

@@ -106,8 +106,8 @@ class RidgeModel:
     fitted with ``keep_downdate=True``. ``downdate_form`` says how B gives
     M = (Z^T Z + lam I)^-1: ``"complement"``, M = (I - B B^T) / lam (from an eigendecomposition,
     or the kernel Cholesky: r = frames); ``"inverse_factor"``, M = B B^T with B = C^-T the
-    inverse of the primal Cholesky factor (r = features; no subtraction, so no digits lost at
-    small lambda). ``to_arrays`` stores them as ``downdate_basis`` (complement, the only form
+    inverse of the primal Cholesky factor (r = features; M_RR is then formed without a
+    subtraction). ``to_arrays`` stores them as ``downdate_basis`` (complement, the only form
     of older model files) and ``downdate_inverse_factor``.
     """
 
