@@ -414,7 +414,7 @@ def fit_ridge(
         raise RidgeInputError(f"criterion must be 'loo', 'gcv' or 'block', got {criterion!r}")
     if block_frames < 1 or gap_frames < 0:
         raise RidgeInputError("block_frames must be >= 1 and gap_frames >= 0")
-    integer = isinstance(select_frames, int) and not isinstance(select_frames, bool)
+    integer = isinstance(select_frames, int | np.integer) and not isinstance(select_frames, bool)
     if select_frames is not None and not (integer and select_frames >= 3):
         raise RidgeInputError(f"select_frames must be None or an int >= 3, not {select_frames!r}")
     if auto and n < 3:
@@ -441,7 +441,8 @@ def fit_ridge(
     cv = None
     factor: Float64Array | None = None
     form: DowndateForm = "complement"
-    stride = selection_stride(n, select_frames) if auto else 1
+    select = None if select_frames is None else int(select_frames)
+    stride = selection_stride(n, select) if auto else 1
     if auto and stride > 1:
         cv = select_on_subsample(
             Zv, t, lambda_grid(lam_grid), criterion, block_frames, gap_frames, angle_std**2, stride
