@@ -191,6 +191,8 @@ def run(
         "target_ratio": TARGET_RATIO,
         "load_avg": (load_before, os.getloadavg()[0]),
         "cpus": os.cpu_count(),
+        # BLAS threads change the ratios (LAPACK's sytrd suffers most from a busy machine).
+        "openblas_threads": os.environ.get("OPENBLAS_NUM_THREADS", "default"),
     }
 
 
@@ -215,7 +217,8 @@ def report(result: dict[str, Any]) -> None:
     lo, hi = result["load_avg"]
     print(
         f"median of {result['repeats']} interleaved repeats; target auto/base <= "
-        f"{result['target_ratio']}; load average {lo:.2f} -> {hi:.2f} on {result['cpus']} CPUs"
+        f"{result['target_ratio']}; load average {lo:.2f} -> {hi:.2f} on {result['cpus']} CPUs; "
+        f"OPENBLAS_NUM_THREADS={result['openblas_threads']}"
     )
 
 
