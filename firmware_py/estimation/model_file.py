@@ -44,7 +44,7 @@ from .ridge import RidgeModel
 from .tracking import Keyframes, PointTracker, TrackerConfig
 
 FORMAT = "sonojoint-model"
-VERSION = 1
+VERSION = 2  # 2: tracker refresh settings, Cholesky-form downdate (docs/formats.md)
 
 
 class ModelFileError(SonojointError):
