@@ -16,6 +16,7 @@ from firmware_py.estimation.model_file import (
     VERSION,
     ModelFileError,
     SavedModel,
+    _digest,
     load_model,
     save_model,
 )
@@ -144,3 +145,22 @@ def test_saved_model_gets_the_umask_mode_not_mkstemps_0600(
     finally:
         os.umask(previous)
     assert stat.S_IMODE(path.stat().st_mode) == 0o640
+
+
+def test_a_version_1_file_is_still_read(
+    calibrated: tuple[Estimator, list[np.ndarray]], tmp_path: Path
+) -> None:
+    """Version 1 had no tracker refresh settings: such a file loads with their defaults."""
+    path = _saved(calibrated, tmp_path)
+    with np.load(path) as archive:
+        arrays = {name: archive[name] for name in archive.files}
+    header = json.loads(arrays.pop("header").tobytes())
+    del header["sha256"]
+    header["version"] = 1
+    for name in ("refresh_age_s", "refresh_min_agree"):
+        del header["tracker"][name]
+    header["sha256"] = _digest(arrays, header)
+    arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
+    np.savez(path, **arrays)  # type: ignore[arg-type]
+    loaded = load_model(path)
+    assert loaded.tracker.refresh_age_s == TrackerConfig().refresh_age_s
