@@ -80,3 +80,16 @@ def test_too_few_corners_is_a_clear_error() -> None:
     flat = np.full((128, 128), 90, dtype=np.uint8)
     with pytest.raises(InputError, match="trackable points"):
         PointTracker(flat)
+
+
+def test_registration_from_a_keyframe_recovers_a_known_shift() -> None:
+    """Registration against a keyframe corrects a start that is 1 px off."""
+    reference = texture(256)
+    tracker = PointTracker(reference, TrackerConfig(max_corners=300, border_px=30))
+    moved, matrix = warp(reference, dx=2.3, dy=-1.1)
+    expected = _expected(tracker.points, matrix).astype(np.float32)
+    share = np.arange(tracker.n_points)
+    target, ok = tracker._register(0, moved, share, expected + np.float32(1.0))
+    error = np.linalg.norm(target - expected, axis=1)[ok]
+    assert ok.mean() > 0.9
+    assert np.median(error) < 0.1

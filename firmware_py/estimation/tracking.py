@@ -270,13 +270,7 @@ class PointTracker:
             share = share[healthy[share]]
             if len(share):
                 registered = len(share)
-                target, ok_reg = self._lk_pass(
-                    self.keyframes.images[index],
-                    frame,
-                    self.keyframes.points[index][share],
-                    initial=moved[share],
-                    level=c.register_level,
-                )
+                target, ok_reg = self._register(index, frame, share, moved[share])
                 agree = ok_reg & (
                     np.abs(target - moved[share]).max(axis=1) <= c.max_disagreement_px
                 )
@@ -291,6 +285,18 @@ class PointTracker:
         self.points = moved
         self.healthy = healthy
         return TrackStep(self.n_healthy, index, False, registered)
+
+    def _register(
+        self, index: int, frame: GreyImage, share: npt.NDArray[np.intp], initial: Points
+    ) -> tuple[Points, BoolArray]:
+        """LK from keyframe `index` for the points `share`, starting at `initial`."""
+        return self._lk_pass(
+            self.keyframes.images[index],
+            frame,
+            self.keyframes.points[index][share],
+            initial=initial,
+            level=self.config.register_level,
+        )
 
     def _stale(self, index: int) -> bool:
         """Is keyframe `index` old enough to be re-taken (never during calibration)?"""
