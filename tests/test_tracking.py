@@ -93,3 +93,25 @@ def test_registration_from_a_keyframe_recovers_a_known_shift() -> None:
     error = np.linalg.norm(target - expected, axis=1)[ok]
     assert ok.mean() > 0.9
     assert np.median(error) < 0.1
+
+
+def test_registration_against_a_keyframe_that_no_longer_matches_is_rejected() -> None:
+    """A stale keyframe sends each point to its own false match; the spread check refuses them.
+
+    The scene does not move, so frame-to-frame tracking is exact; keyframe 0's image is then
+    swapped for an unrelated texture (all its speckle renewed) at the same point positions.
+    """
+    reference = texture(256)
+    moved_px = {}
+    for spread in (0.0, 1.0):
+        config = TrackerConfig(max_corners=300, border_px=30, max_correction_spread_px=spread)
+        tracker = PointTracker(reference, config)
+        start = tracker.points.copy()
+        tracker.learning = False
+        tracker.keyframes.images[0] = texture(256, seed=7)
+        for _ in range(4):  # every point registered once (a quarter a frame)
+            tracker.update(reference)
+        moved_px[spread] = np.linalg.norm(tracker.points - start, axis=1)
+    # Measured: 10 % of the points taken to false matches without the check, 3.7 % with it.
+    assert np.mean(moved_px[0.0] > 0.5) > 0.05
+    assert np.mean(moved_px[1.0] > 0.5) < 0.5 * np.mean(moved_px[0.0] > 0.5)

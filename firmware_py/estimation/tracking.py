@@ -53,6 +53,11 @@ class TrackerConfig:
     register_level: int = 1  # pyramid levels for registration (it starts close)
     register_iterations: int = 30  # LK iterations for registration (cost: it rarely converges)
     max_disagreement_px: float = 3.0  # registration vs frame-to-frame beyond this: rejected
+    # A registration whose correction strays more than this (px, either axis) from the median
+    # correction of the points registered with it is rejected too (0 = off). Real drift moves
+    # neighbouring points alike; a keyframe that no longer matches sends each point to a false
+    # match of its own, and accepting those within max_disagreement_px ratchets points away.
+    max_correction_spread_px: float = 0.0
     keyframe_spacing_px: float = 0.5  # new keyframe when farther than this from all others
     max_keyframes: int = 128  # bounded memory (128 x 512x512 = 32 MiB); then reuse
     register_while_learning: bool = False  # on real clips registration helps only after calibration
@@ -274,6 +279,11 @@ class PointTracker:
                 agree = ok_reg & (
                     np.abs(target - moved[share]).max(axis=1) <= c.max_disagreement_px
                 )
+                if c.max_correction_spread_px > 0 and agree.any():
+                    correction = target - moved[share]
+                    typical = np.median(correction[agree], axis=0)
+                    spread = np.abs(correction - typical).max(axis=1)
+                    agree &= spread <= c.max_correction_spread_px
                 # Disagreement is not a loss: the keyframe may just be too far from this
                 # posture for LK to reach. Keep the frame-to-frame position then.
                 moved[share[agree]] = target[agree]
