@@ -65,10 +65,7 @@ def _calibrate(recordings: Sequence[SimRecording], points: int = POINTS) -> dict
     configs = _configs(points)
     calibrator = Calibrator(next(iter(configs.values())))
     for recording in recordings:
-        for frame, t, angle in zip(
-            recording.frames(), recording.t_s, recording.angle_deg, strict=True
-        ):
-            calibrator.add(frame, float(t), float(angle))
+        calibrator.add_recording(recording)
     return {name: calibrator.fit(63.0, config) for name, config in configs.items()}
 
 

@@ -227,10 +227,7 @@ def calibrate(recordings: Sequence[ArrayRecording], config: EstimatorConfig) -> 
     """The calibration part of `stream`: track the frames, fit the ridge model."""
     calibrator = Calibrator(config)
     for recording in recordings:
-        for frame, t, angle in zip(
-            recording.frames(), recording.t_s, recording.angle_deg, strict=True
-        ):
-            calibrator.add(frame, float(t), float(angle))
+        calibrator.add_recording(recording)
     all_t = np.concatenate([r.t_s for r in recordings])
     return calibrator.fit(frame_rate_hz(all_t))
 

@@ -245,10 +245,7 @@ def _calibrate(recordings: Sequence[Any], config: Any) -> _Calibration:
 
     calibrator = Calibrator(config)
     for recording in recordings:
-        for frame, t, angle in zip(
-            recording.frames(), recording.t_s, recording.angle_deg, strict=True
-        ):
-            calibrator.add(frame, float(t), float(angle))
+        calibrator.add_recording(recording)
     fs = frame_rate_hz(np.concatenate([r.t_s for r in recordings]))
     kept = calibrator.fit(fs).kept  # the points the stream protocol keeps (and the tracker set)
     features = np.stack([point_features(p, kept) for p in calibrator.points])

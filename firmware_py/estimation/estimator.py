@@ -7,6 +7,7 @@ protocol is nothing but these two run over recordings.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -17,6 +18,7 @@ from hal.errors import InputError
 from hal.types import GreyImage
 
 from .filters import CausalFilter, FilterConfig
+from .recording import Recording
 from .ridge import RidgeModel, fit_ridge
 from .tracking import BoolArray, PointTracker, TrackerConfig
 
@@ -119,6 +121,17 @@ class Calibrator:
         self.points.append(self.tracker.points.copy())
         self.angles.append(angle_deg)
         return self.tracker.n_healthy
+
+    def add_recording(
+        self, recording: Recording, progress: Callable[[int], None] | None = None
+    ) -> None:
+        """Track every frame of `recording` (`progress(1)` after each, if given)."""
+        for frame, t, angle in zip(
+            recording.frames(), recording.t_s, recording.angle_deg, strict=True
+        ):
+            self.add(frame, float(t), float(angle))
+            if progress:
+                progress(1)
 
     @property
     def n_frames(self) -> int:

@@ -237,12 +237,7 @@ def stream(
     start = time.perf_counter()
     calibrator = Calibrator(config)
     for recording in recordings[:n_calibrate]:
-        for frame, t, angle in zip(
-            recording.frames(), recording.t_s, recording.angle_deg, strict=False
-        ):
-            calibrator.add(frame, float(t), float(angle))
-            if progress:
-                progress(1)
+        calibrator.add_recording(recording, progress)
     all_t = np.concatenate([r.t_s for r in recordings[:n_calibrate]])
     estimator = calibrator.fit(frame_rate_hz(all_t))
     assert calibrator.tracker is not None

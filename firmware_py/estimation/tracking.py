@@ -276,11 +276,9 @@ class PointTracker:
             if len(share):
                 registered = len(share)
                 target, ok_reg = self._register(index, frame, share, moved[share])
-                agree = ok_reg & (
-                    np.abs(target - moved[share]).max(axis=1) <= c.max_disagreement_px
-                )
+                correction = target - moved[share]
+                agree = ok_reg & (np.abs(correction).max(axis=1) <= c.max_disagreement_px)
                 if c.max_correction_spread_px > 0 and agree.any():
-                    correction = target - moved[share]
                     typical = np.median(correction[agree], axis=0)
                     spread = np.abs(correction - typical).max(axis=1)
                     agree &= spread <= c.max_correction_spread_px

@@ -34,7 +34,8 @@ class ImageCheck:
     def blank(self, image: GreyImage) -> bool:
         s = self.config.subsample
         view = image[::s, ::s]
-        # OpenCV's one pass over the strided view: numpy's mean then std are two, plus a copy.
+        # One OpenCV pass over a compact copy of the subsampled view (1/16 of the frame):
+        # numpy's mean then std are two passes, and std makes frame-sized temporaries.
         mean, std = cv2.meanStdDev(np.ascontiguousarray(view))
         return bool(mean[0, 0] < self.config.blank_mean or std[0, 0] < self.config.blank_std)
 
