@@ -21,11 +21,19 @@ def texture(size: int = 256, seed: int = 0) -> npt.NDArray[np.uint8]:
 
 
 def warp(
-    image: npt.NDArray[np.uint8], dx: float = 0.0, dy: float = 0.0, rotation_deg: float = 0.0
+    image: npt.NDArray[np.uint8],
+    dx: float = 0.0,
+    dy: float = 0.0,
+    rotation_deg: float = 0.0,
+    stretch_x: float = 1.0,
 ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.float64]]:
-    """The image moved by a rotation about its centre then a translation; and the 2x3 matrix."""
+    """The image stretched along x and rotated about its centre, then translated; and the 2x3
+    matrix."""
     h, w = image.shape
     matrix = cv2.getRotationMatrix2D((w / 2, h / 2), rotation_deg, 1.0)
+    matrix[:, 0] *= stretch_x
+    centre = np.array([w / 2, h / 2])
+    matrix[:, 2] += centre - matrix @ np.append(centre, 1.0)  # the centre stays put
     matrix[:, 2] += (dx, dy)
     moved = cv2.warpAffine(
         image, matrix, (w, h), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT

@@ -1,10 +1,11 @@
-"""Guided trials in memory, small and fast: a texture that slides with the angle.
+"""Guided trials in memory, small and fast: a texture that slides and stretches with the angle.
 
 Each trial follows the paper's kind of target (a sine about 0 deg, amplitude per cycle from
 20/40/60 deg) with a short period so that a trial is a few hundred frames, and has its times
 from 0, as session trials do. The image moves linearly with `image_angle_deg`, while the
 goniometer reads `angle_deg`: the two differ only where a test makes them (an offset, noise,
-a stuck goniometer) to build a model that should be refused.
+a stuck goniometer) to build a model that should be refused. The stretch (as muscle deforms)
+keeps the angle learnable by relative features, which ignore a pure slide by design.
 """
 
 from __future__ import annotations
@@ -47,7 +48,10 @@ def trial(
     image_angle = image_scale * target_deg(t_s, amplitudes)
     base = texture(SIZE + 40, seed)
     images = np.stack(
-        [warp(base, dx=a / 10.0)[0][20 : 20 + SIZE, 20 : 20 + SIZE] for a in image_angle]
+        [
+            warp(base, dx=a / 10.0, stretch_x=1.0 + a / 300.0)[0][20 : 20 + SIZE, 20 : 20 + SIZE]
+            for a in image_angle
+        ]
     )
     angle = image_angle + angle_offset_deg + angle_noise_deg * rng.standard_normal(len(t_s))
     if stuck_goniometer:  # reads one value whatever the wrist does

@@ -25,7 +25,10 @@ from hal.video import open_clip
 
 from .synthetic import moving_clip
 
-CONFIG = EstimatorConfig(tracker=TrackerConfig(max_corners=200, min_points=20))
+# Point features without the field cleaning (on by default): these tests are about what the
+# relative option does to the coordinates themselves.
+CONFIG = EstimatorConfig(tracker=TrackerConfig(max_corners=200, min_points=20), field=None)
+ABSOLUTE = dataclasses.replace(CONFIG, relative_features=False)
 
 
 @settings(max_examples=60, deadline=None)
@@ -119,7 +122,7 @@ def test_models_fitted_from_one_calibration_share_its_tracker(tmp_path: Path) ->
     clip = open_clip(moving_clip(tmp_path, "share", n=90))
     frames = list(clip.frames())
     relative = dataclasses.replace(CONFIG, relative_features=True, lam=100.0)
-    shared = Calibrator(CONFIG)
+    shared = Calibrator(ABSOLUTE)
     alone = Calibrator(relative)
     for frame, t, angle in zip(frames[:60], clip.t_s, clip.angle_deg, strict=False):
         shared.add(frame, float(t), float(angle))

@@ -112,7 +112,8 @@ def test_lost_points_give_the_estimate_of_the_model_refit_without_them(
     from firmware_py.estimation.estimator import Calibrator, point_features, relative_points
     from firmware_py.estimation.ridge import fit_ridge
 
-    config = dataclasses.replace(CONFIG, relative_features=relative)
+    # Without the field cleaning, so that the refit below is on the raw point features.
+    config = dataclasses.replace(CONFIG, relative_features=relative, field=None)
     clip = open_clip(moving_clip(tmp_path, "cal", n=130))
     calibrator = Calibrator(config)
     for frame, t, angle in zip(clip.frames(), clip.t_s, clip.angle_deg, strict=True):

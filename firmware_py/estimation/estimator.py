@@ -7,8 +7,9 @@ protocol is nothing but these two run over recordings.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -17,12 +18,14 @@ import numpy.typing as npt
 from hal.errors import InputError
 from hal.types import GreyImage
 
+from .field import DisplacementField, FieldConfig
 from .filters import CausalFilter, FilterConfig
 from .recording import Recording
 from .ridge import RidgeModel, fit_ridge
 from .tracking import BoolArray, PointTracker, TrackerConfig
 
 FloatArray = npt.NDArray[np.float64]
+FeatureKind = Literal["points", "field"]
 
 
 def point_features(
@@ -82,21 +85,52 @@ class SlipCompensator:
 class EstimatorConfig:
     """Everything that shapes an estimate, apart from the data."""
 
-    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    tracker: TrackerConfig = dataclasses.field(default_factory=TrackerConfig)
     # Online: no filter by default, because any causal low-pass delays the angle (filters.py).
-    filter: FilterConfig = field(default_factory=FilterConfig)
+    filter: FilterConfig = dataclasses.field(default_factory=FilterConfig)
     lam: float | Literal["auto"] = 10.0  # ridge lambda, or "auto" for cross-validation
     min_kept_points: int = 20
     # Subtract the points' common translation (estimated from the healthy points, see
     # `relative_points`): a whole-view shift (the probe slipping over the skin) and the common
     # part of tracking drift are then not read as angle, but neither is a common motion that
-    # carries the angle. Off: with lambda 100 it meets the 3 deg stream target on the shortened
-    # simulator and improves four of five real splits, but on the full-size simulator (512 px,
-    # 1000 points), where the tracker drifts 5-11 px against the tissue, it is far worse than
-    # absolute coordinates (docs/drift.md).
-    relative_features: bool = False
+    # carries the angle. On by default, with the field cleaning below (docs/drift.md, "Robust
+    # displacement field"): together they beat absolute coordinates on four of the five real
+    # splits and on the simulator's streams, except its full-size one.
+    relative_features: bool = True
     # Slip compensation (SlipCompensator): time constant in seconds, 0 = off.
     slip_time_constant_s: float = 0.0
+    # "points": every kept point's x and y (the paper's); "field": the node displacements of a
+    # smooth field fitted robustly to the points each frame (field.py, docs/drift.md).
+    features: FeatureKind = "points"
+    # The robust displacement field (field.py). With point features it cleans them: a point's
+    # departure from the field is clipped at the Huber limit, so points sliding off their
+    # tissue stop pulling the angle. None: no cleaning (field features then use the defaults).
+    field: FieldConfig | None = dataclasses.field(default_factory=FieldConfig)
+
+    def field_map(self, reference: FloatArray) -> DisplacementField | None:
+        """The field this configuration fits, around calibration mean positions `reference`."""
+        if self.features == "points" and self.field is None:
+            return None
+        return DisplacementField(reference, self.field or FieldConfig(), self.relative_features)
+
+
+def calibration_features(
+    kept_points: FloatArray, config: EstimatorConfig
+) -> tuple[FloatArray, DisplacementField | None]:
+    """(frames, kept, 2) coordinates, every point healthy, to (frames, features).
+
+    Also returns the configuration's field (its reference is the points' mean position over
+    these frames), so that later frames are mapped exactly the same way.
+    """
+    field = config.field_map(kept_points.mean(axis=0))
+    healthy = np.ones(kept_points.shape[1], dtype=bool)
+    if field is not None and config.features == "field":
+        return np.stack([field.features(p, healthy) for p in kept_points]), field
+    if field is not None:
+        kept_points = np.stack([field.cleaned(p, healthy) for p in kept_points])
+    if config.relative_features:
+        kept_points = kept_points - kept_points.mean(axis=1, keepdims=True)
+    return kept_points.reshape(len(kept_points), -1), field
 
 
 @dataclass
@@ -105,8 +139,8 @@ class Calibrator:
 
     config: EstimatorConfig
     tracker: PointTracker | None = None
-    points: list[npt.NDArray[np.float32]] = field(default_factory=list)
-    angles: list[float] = field(default_factory=list)
+    points: list[npt.NDArray[np.float32]] = dataclasses.field(default_factory=list)
+    angles: list[float] = dataclasses.field(default_factory=list)
     _always_healthy: BoolArray | None = None
 
     def add(self, frame: GreyImage, t_s: float, angle_deg: float) -> int:
@@ -154,21 +188,33 @@ class Calibrator:
                 f"the whole calibration (need {config.min_kept_points})"
             )
         relative = config.relative_features
-        features = np.stack([point_features(p, kept, relative) for p in self.points])
+        kept_points = np.stack([p[kept] for p in self.points]).astype(np.float64)
+        features, field = calibration_features(kept_points, config)
         angles = np.asarray(self.angles)
         # keep_downdate: lost points are later removed from the model exactly (Estimator).
-        model = fit_ridge(features, angles, config.lam, keep_downdate=True)
+        # Field features need none: a lost point just stops weighing in the field's fit.
+        field_features = config.features == "field"
+        model = fit_ridge(features, angles, config.lam, keep_downdate=not field_features)
         self.tracker.learning = False
-        # The kept points' mean positions over the calibration: the reference of relative
-        # features, and (averaged over the points) the centre slip compensation holds to.
-        reference = slip = None
-        if relative or config.slip_time_constant_s > 0:
-            mean_kept = np.stack([p[kept] for p in self.points]).astype(np.float64).mean(axis=0)
-            reference = mean_kept if relative else None
-            if config.slip_time_constant_s > 0:
-                centre = mean_kept.mean(axis=0)
-                slip = SlipCompensator(centre, config.slip_time_constant_s * fs_hz)
-        return Estimator(self.tracker, model, kept, config.filter, fs_hz, relative, slip, reference)
+        # The kept points' mean positions over the calibration: the reference of relative and
+        # field features, and (averaged over the points) the centre slip compensation holds to.
+        mean_kept = kept_points.mean(axis=0)
+        reference = mean_kept if relative or field is not None else None
+        slip = None
+        if config.slip_time_constant_s > 0:
+            slip = SlipCompensator(mean_kept.mean(axis=0), config.slip_time_constant_s * fs_hz)
+        return Estimator(
+            self.tracker,
+            model,
+            kept,
+            config.filter,
+            fs_hz,
+            relative,
+            slip,
+            reference,
+            field,
+            config.features,
+        )
 
 
 @dataclass(frozen=True)
@@ -191,10 +237,14 @@ class Estimator:
         relative_features: bool = False,
         slip: SlipCompensator | None = None,
         relative_reference: FloatArray | None = None,
+        field: DisplacementField | None = None,
+        feature_kind: FeatureKind = "points",
     ) -> None:
         """`relative_reference`: (kept, 2) calibration mean positions of the kept points, so
         that relative features take the common translation from the healthy points only; None
-        (model files written before it existed) subtracts the mean of all kept points."""
+        (model files written before it existed) subtracts the mean of all kept points.
+        `field`: the robust displacement field: the features if `feature_kind` is "field",
+        else the point cleaning (None: none)."""
         if filter_config.kind == "zerophase":
             raise ValueError("a zero-phase filter needs the future: it cannot run online")
         self.tracker = tracker
@@ -206,6 +256,8 @@ class Estimator:
         self.relative_features = relative_features
         self.relative_reference = relative_reference
         self.slip = slip
+        self.field = field
+        self.feature_kind: FeatureKind = feature_kind
         # The model in use: `model` refit without the kept points that are currently lost, by
         # the exact ridge downdate (no calibration data needed), redone only when that set
         # changes. A lost point's frozen coordinate would otherwise bias every estimate.
@@ -234,15 +286,11 @@ class Estimator:
         if self.slip is not None:
             points = points.copy()
             points[self.kept] = self.slip.correct(points[self.kept].astype(np.float64))
-        lost = ~self.tracker.healthy[self.kept]
-        if self.relative_features and self.relative_reference is not None:
-            kept_points = points[self.kept].astype(np.float64)
-            features = relative_points(kept_points, ~lost, self.relative_reference).ravel()
-        else:
-            features = point_features(points, self.kept, self.relative_features)
-        if not np.array_equal(lost, self._active_lost):
-            self._active = self._model_without(lost)
-            self._active_lost = lost
+        healthy = self.tracker.healthy[self.kept]
+        features = self.features(points[self.kept].astype(np.float64), healthy)
+        if self.feature_kind == "points" and not np.array_equal(~healthy, self._active_lost):
+            self._active = self._model_without(~healthy)
+            self._active_lost = ~healthy
         # The bare dot product: `predict`'s input checks cost 6x more than the product itself.
         angle = float(features @ self._active.weights_raw + self._active.intercept_deg)
         if self.filter_config.kind == "causal":
@@ -252,3 +300,19 @@ class Estimator:
             angle = self._filter.step(angle)
         kept_healthy = int((self.tracker.healthy & self.kept).sum())
         return Estimate(angle, kept_healthy, reacquired)
+
+    def features(self, kept_points: FloatArray, healthy: BoolArray) -> FloatArray:
+        """The model's input from the kept points' positions and health (`estimate` uses it).
+
+        Point features keep the lost points' frozen coordinates (the model in use, refit
+        without them, ignores them); field features leave lost points out of the field's fit.
+        """
+        if self.field is not None and self.feature_kind == "field":
+            return self.field.features(kept_points, healthy)
+        if self.field is not None:
+            kept_points = self.field.cleaned(kept_points, healthy)
+        if self.relative_features and self.relative_reference is not None:
+            return relative_points(kept_points, healthy, self.relative_reference).ravel()
+        if self.relative_features:
+            kept_points = kept_points - kept_points.mean(axis=0)
+        return np.asarray(kept_points, dtype=np.float64).ravel()

@@ -15,6 +15,9 @@ Layout: an uncompressed-or-deflated NumPy `.npz` archive (a zip of `.npy` arrays
 - `slip_centre`: (2,) float64, the calibration's mean point position, when slip compensation
   is on (its time constant, in frames, is in the header).
 
+The header's `features` ("points" or "field") and `field` (the `FieldConfig`, or null) say how
+the points become the regression's input; the field's reference is `relative_reference`.
+
 `sha256` covers every array (name, dtype, shape and bytes, in name order) and the header
 without its own `sha256` field, so any corruption is caught on load. Files are written to a
 temporary file in the same folder and renamed over the target, so a crash leaves either the old
@@ -38,13 +41,16 @@ import numpy.typing as npt
 
 from hal.errors import SonojointError
 
-from .estimator import Estimator, SlipCompensator
+from .estimator import Estimator, FeatureKind, SlipCompensator
+from .field import DisplacementField, FieldConfig
 from .filters import FilterConfig
 from .ridge import RidgeModel
 from .tracking import Keyframes, PointTracker, TrackerConfig
 
 FORMAT = "sonojoint-model"
-VERSION = 2  # 2: tracker refresh settings, Cholesky-form downdate (docs/formats.md)
+# 2: tracker refresh settings, Cholesky-form downdate; 3: field features and point cleaning
+# (docs/formats.md).
+VERSION = 3
 
 
 class ModelFileError(SonojointError):
@@ -64,6 +70,8 @@ class SavedModel:
     slip_centre: npt.NDArray[np.float64] | None = None  # calibration centre, if compensating
     slip_time_constant_frames: float = 0.0
     relative_reference: npt.NDArray[np.float64] | None = None
+    features: FeatureKind = "points"
+    field: FieldConfig | None = None  # the robust field's settings, if the model uses one
 
     @classmethod
     def from_estimator(cls, estimator: Estimator, metadata: dict[str, Any]) -> SavedModel:
@@ -80,6 +88,8 @@ class SavedModel:
             None if estimator.slip is None else estimator.slip.centre,
             0.0 if estimator.slip is None else 1.0 / estimator.slip.alpha,
             estimator.relative_reference,
+            estimator.feature_kind,
+            None if estimator.field is None else estimator.field.config,
         )
 
     def to_estimator(self) -> Estimator:
@@ -88,6 +98,11 @@ class SavedModel:
         slip = None
         if self.slip_centre is not None:
             slip = SlipCompensator(self.slip_centre, self.slip_time_constant_frames)
+        field = None
+        if self.field is not None:
+            if self.relative_reference is None:
+                raise ModelFileError("a model with a displacement field needs its reference")
+            field = DisplacementField(self.relative_reference, self.field, self.relative_features)
         return Estimator(
             tracker,
             self.ridge,
@@ -97,6 +112,8 @@ class SavedModel:
             self.relative_features,
             slip,
             self.relative_reference,
+            field,
+            self.features,
         )
 
 
@@ -137,6 +154,8 @@ def save_model(path: Path | str, model: SavedModel) -> None:
         "fs_hz": model.fs_hz,
         "relative_features": model.relative_features,
         "slip_time_constant_frames": model.slip_time_constant_frames,
+        "features": model.features,
+        "field": None if model.field is None else dataclasses.asdict(model.field),
         "metadata": model.metadata,
     }
     header["sha256"] = _digest(arrays, header)
@@ -227,6 +246,14 @@ def load_model(path: Path | str) -> SavedModel:
             arrays.get("slip_centre"),
             float(header.get("slip_time_constant_frames", 0.0)),
             arrays.get("relative_reference"),
+            _feature_kind(header.get("features", "points")),
+            None if header.get("field") is None else FieldConfig(**header["field"]),
         )
     except (KeyError, TypeError, ValueError) as err:
         raise ModelFileError(f"{source}: incomplete model file ({err})") from None
+
+
+def _feature_kind(value: object) -> FeatureKind:
+    if value == "points" or value == "field":
+        return value
+    raise ValueError(f"unknown features {value!r}")

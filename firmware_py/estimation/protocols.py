@@ -20,7 +20,7 @@ import numpy.typing as npt
 
 from hal.errors import InputError
 
-from .estimator import Calibrator, Estimator, EstimatorConfig, point_features
+from .estimator import Calibrator, Estimator, EstimatorConfig, calibration_features
 from .filters import FilterConfig, filter_offline
 from .metrics import r2, rmse
 from .recording import Recording
@@ -184,9 +184,7 @@ def within_trial(
         points, kept, n_found = track_recording(recording, config, progress)
         if int(kept.sum()) < config.min_kept_points:
             raise InputError(f"{recording.name}: only {int(kept.sum())} points tracked throughout")
-        if config.relative_features:
-            points = points - points[:, kept, :].mean(axis=1, keepdims=True)
-        features = points[:, kept, :].reshape(len(points), -1)
+        features, _ = calibration_features(points[:, kept, :], config)
         keep = trim_cycles(recording.t_s, period_s)
         fs = frame_rate_hz(recording.t_s)
         x = filter_offline(features[keep], zerophase, fs)
@@ -278,9 +276,10 @@ def _calibration_fit(
     calibrator: Calibrator, recordings: Sequence[Recording], estimator: Estimator
 ) -> ClipResult:
     """The calibration clips as one result: the model's fit on its own training frames."""
-    points = np.stack(calibrator.points)
+    kept = estimator.kept
+    healthy = np.ones(int(kept.sum()), dtype=bool)
     features = np.stack(
-        [point_features(p, estimator.kept, estimator.relative_features) for p in points]
+        [estimator.features(p[kept].astype(np.float64), healthy) for p in calibrator.points]
     )
     return ClipResult(
         "+".join(r.name for r in recordings),

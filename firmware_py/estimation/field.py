@@ -1,0 +1,172 @@
+"""Field features: the points' displacement as a smooth field on a coarse grid, fitted robustly.
+
+The paper regresses the angle on every point's x and y. Those features carry each point's own
+tracking error straight into the angle, and the fitted weights (large, of both signs, on
+neighbouring points) amplify it: a few points sliding off their tissue as speckle renews move
+the estimate by degrees (docs/drift.md). Muscle deforms smoothly, so the displacement that
+carries the angle is smooth too. Here each frame's displacements from the calibration's mean
+positions are fitted by a bilinear field on a grid of nodes over the points' bounding box:
+
+- least squares with a first-difference smoothness penalty (nodes with few or no points take
+  their neighbours' values, so the system is never singular);
+- then a few reweightings that down-weight points far from the field (Huber weights at
+  `huber_k` times the robust residual scale), so points that have drifted off their tissue,
+  or are about to be lost, barely move it;
+- lost points get weight 0: no model downdate is needed, the features keep their meaning.
+
+The features are the nodes' x and y displacements (2 per node), optionally with the healthy
+points' common translation removed first (`relative`, as for point features). Each point
+touches four nodes, so the normal equations are assembled with `np.bincount` from 16 products
+per point instead of a dense (points x nodes) matrix: about 0.1 ms a pass at 1000 points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+IntArray = npt.NDArray[np.intp]
+
+# Keeps the normal equations positive definite even with every point lost (the smoothness
+# penalty alone leaves the common value free). Small against any point's weight (~0.25).
+_TIKHONOV = 1e-6
+
+
+@dataclass(frozen=True)
+class FieldConfig:
+    """How the displacement field is fitted (docs/drift.md measures the choices)."""
+
+    grid_x: int = 8  # nodes across the points' bounding box
+    grid_y: int = 8  # nodes down it
+    smoothness: float = 1.0  # weight of the squared difference between neighbouring nodes
+    robust_iterations: int = 2  # reweightings after the first fit (0 = plain least squares)
+    huber_k: float = 1.5  # residuals beyond this many robust scales are down-weighted
+
+    def __post_init__(self) -> None:
+        if self.grid_x < 2 or self.grid_y < 2:
+            grid = f"{self.grid_x}x{self.grid_y}"
+            raise ValueError(f"the field grid needs >= 2 nodes each way (got {grid})")
+        if self.smoothness < 0 or self.robust_iterations < 0 or self.huber_k <= 0:
+            raise ValueError("field smoothness and robust_iterations must be >= 0, huber_k > 0")
+
+
+@dataclass(frozen=True)
+class FieldFit:
+    nodes: FloatArray  # (nodes, 2) displacements
+    residual: FloatArray  # (points, 2) each point's displacement minus the field's there
+    distance: FloatArray  # (points,) the residuals' lengths
+    limit: float  # the last reweighting's Huber limit (px); inf without reweighting
+
+
+class DisplacementField:
+    """Feature map: kept points (and their health) to the fitted nodes' displacements."""
+
+    def __init__(
+        self, reference: FloatArray, config: FieldConfig = FieldConfig(), relative: bool = True
+    ) -> None:
+        """`reference`: (points, 2) calibration mean positions, the zero of the displacement."""
+        self.reference = np.asarray(reference, dtype=np.float64)
+        self.config = config
+        self.relative = relative
+        nx, ny = config.grid_x, config.grid_y
+        self.n_nodes = nx * ny
+        lo = self.reference.min(axis=0)
+        span = np.maximum(self.reference.max(axis=0) - lo, 1e-9)
+        tx = np.clip((self.reference[:, 0] - lo[0]) / span[0] * (nx - 1), 0.0, nx - 1 - 1e-9)
+        ty = np.clip((self.reference[:, 1] - lo[1]) / span[1] * (ny - 1), 0.0, ny - 1 - 1e-9)
+        ix, iy = tx.astype(np.intp), ty.astype(np.intp)
+        fx, fy = tx - ix, ty - iy
+        # Each point's four nodes and bilinear weights, (points, 4).
+        self._nodes: IntArray = np.stack(
+            [iy * nx + ix, iy * nx + ix + 1, (iy + 1) * nx + ix, (iy + 1) * nx + ix + 1], axis=1
+        )
+        self._weights: FloatArray = np.stack(
+            [(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1
+        )
+        # The 16 node pairs per point, flattened, for assembling the normal matrix.
+        self._pairs: IntArray = (
+            self._nodes[:, :, np.newaxis] * self.n_nodes + self._nodes[:, np.newaxis, :]
+        ).reshape(len(self.reference), 16)
+        self._pair_weights: FloatArray = (
+            self._weights[:, :, np.newaxis] * self._weights[:, np.newaxis, :]
+        ).reshape(len(self.reference), 16)
+        self._penalty = config.smoothness * _difference_gram(nx, ny) + _TIKHONOV * np.eye(
+            self.n_nodes
+        )
+
+    @property
+    def n_features(self) -> int:
+        return 2 * self.n_nodes
+
+    def features(self, points: FloatArray, healthy: BoolArray) -> FloatArray:
+        """(2 * nodes,) node displacements, x then y per node, from (points, 2) positions."""
+        return self.fit(points, healthy).nodes.ravel()
+
+    def cleaned(self, points: FloatArray, healthy: BoolArray) -> FloatArray:
+        """The points with each one's departure from the field clipped at the Huber limit.
+
+        A point that agrees with its neighbours keeps its position (and its local detail); one
+        that has slid off its tissue is pulled back to the limit's distance from the field.
+        """
+        fit = self.fit(points, healthy)
+        shrink = np.minimum(1.0, fit.limit / np.maximum(fit.distance, 1e-12))
+        return points - fit.residual * (1.0 - shrink)[:, np.newaxis]
+
+    def at_points(self, nodes: FloatArray) -> FloatArray:
+        """(points, 2): the field given by (nodes, 2) values, at the reference points."""
+        return np.asarray(np.einsum("pk,pkc->pc", self._weights, nodes[self._nodes]))
+
+    def fit(self, points: FloatArray, healthy: BoolArray) -> FieldFit:
+        """The robust fit of one frame (see the module docstring)."""
+        displacement = np.asarray(points, dtype=np.float64) - self.reference
+        weight = healthy.astype(np.float64)
+        if self.relative and healthy.any():
+            displacement = displacement - displacement[healthy].mean(axis=0)
+        nodes = self._solve(displacement, weight)
+        limit = np.inf
+        for iteration in range(self.config.robust_iterations + 1):
+            residual = displacement - self.at_points(nodes)
+            distance = np.sqrt((residual**2).sum(axis=1))
+            if iteration == self.config.robust_iterations or not healthy.any():
+                break
+            scale = 1.4826 * float(np.median(distance[healthy])) + 1e-6
+            limit = self.config.huber_k * scale
+            weight = healthy * np.minimum(1.0, limit / np.maximum(distance, 1e-12))
+            nodes = self._solve(displacement, weight)
+        return FieldFit(nodes, residual, distance, limit)
+
+    def _solve(self, displacement: FloatArray, weight: FloatArray) -> FloatArray:
+        """Weighted penalised least squares: (nodes, 2) displacements."""
+        n = self.n_nodes
+        gram = np.bincount(
+            self._pairs.ravel(), (self._pair_weights * weight[:, np.newaxis]).ravel(), n * n
+        ).reshape(n, n)
+        spread = self._weights * weight[:, np.newaxis]
+        rhs = np.stack(
+            [
+                np.bincount(self._nodes.ravel(), (spread * displacement[:, [c]]).ravel(), n)
+                for c in (0, 1)
+            ],
+            axis=1,
+        )
+        return np.asarray(np.linalg.solve(gram + self._penalty, rhs), dtype=np.float64)
+
+
+def _difference_gram(nx: int, ny: int) -> FloatArray:
+    """D^T D for the first differences between horizontally and vertically adjacent nodes."""
+    n = nx * ny
+    gram = np.zeros((n, n))
+    index = np.arange(n).reshape(ny, nx)
+    for a, b in (
+        (index[:, :-1].ravel(), index[:, 1:].ravel()),
+        (index[:-1, :].ravel(), index[1:, :].ravel()),
+    ):
+        np.add.at(gram, (a, a), 1.0)
+        np.add.at(gram, (b, b), 1.0)
+        np.add.at(gram, (a, b), -1.0)
+        np.add.at(gram, (b, a), -1.0)
+    return gram
