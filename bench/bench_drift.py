@@ -45,10 +45,11 @@ FloatArray = npt.NDArray[np.float64]
 
 # name -> what differs from the default EstimatorConfig (the tracker is always the same).
 CONFIGS: dict[str, dict[str, Any]] = {
-    "default (absolute, lambda 10)": {},
-    "absolute, lambda 100": {"lam": 100.0},
-    "relative, lambda 10": {"relative_features": True},
-    "relative, lambda 100": {"relative_features": True, "lam": 100.0},
+    "default (relative, cleaned, lambda 10)": {},
+    "absolute, lambda 10 (the paper's)": {"relative_features": False, "field": None},
+    "relative, lambda 100": {"field": None, "lam": 100.0},
+    "relative, cleaned, lambda 100": {"lam": 100.0},
+    "field features, lambda 10": {"features": "field"},
 }
 
 

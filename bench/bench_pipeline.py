@@ -53,7 +53,6 @@ from firmware_py.estimation.estimator import (
     Calibrator,
     Estimator,
     EstimatorConfig,
-    point_features,
 )
 from firmware_py.estimation.protocols import frame_rate_hz, stream
 from firmware_py.estimation.recording import ArrayRecording
@@ -325,14 +324,15 @@ def _median_of_repeats(per_repeat: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def predict_cost(estimator: Estimator, n: int = 3000) -> dict[str, float]:
-    """Per-frame features + predict as `Estimator.step` does it, and the bare dot product."""
+    """Per-frame features (the field cleaning included) + predict as `Estimator.step` does it,
+    and the bare dot product."""
     points, kept, model = estimator.tracker.points, estimator.kept, estimator.model
-    relative = estimator.relative_features
-    x = point_features(points, kept, relative)
+    healthy = estimator.tracker.healthy[kept]
+    x = estimator.features(points[kept].astype(np.float64), healthy)
     w, b = np.asarray(model.weights_raw), model.intercept_deg
 
     def features_predict() -> float:
-        return float(model.predict(point_features(points, kept, relative)))
+        return float(model.predict(estimator.features(points[kept].astype(np.float64), healthy)))
 
     def dot() -> float:
         return float(x @ w + b)
