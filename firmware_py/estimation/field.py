@@ -26,6 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+import scipy.sparse
+from scipy.linalg import lapack
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -87,6 +89,13 @@ class DisplacementField:
         self._weights: FloatArray = np.stack(
             [(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1
         )
+        # The same as a sparse (points x nodes) interpolation matrix, and its transpose.
+        rows = np.repeat(np.arange(len(self.reference)), 4)
+        shape = (len(self.reference), self.n_nodes)
+        self._interpolate = scipy.sparse.csr_matrix(
+            (self._weights.ravel(), (rows, self._nodes.ravel())), shape=shape
+        )
+        self._spread = self._interpolate.T.tocsr()
         # The 16 node pairs per point, flattened, for assembling the normal matrix.
         self._pairs: IntArray = (
             self._nodes[:, :, np.newaxis] * self.n_nodes + self._nodes[:, np.newaxis, :]
@@ -94,6 +103,9 @@ class DisplacementField:
         self._pair_weights: FloatArray = (
             self._weights[:, :, np.newaxis] * self._weights[:, np.newaxis, :]
         ).reshape(len(self.reference), 16)
+        self._pairs_flat = self._pairs.ravel()
+        self._healthy: BoolArray | None = None
+        self._healthy_lhs = np.zeros((self.n_nodes, self.n_nodes))
         self._penalty = config.smoothness * _difference_gram(nx, ny) + _TIKHONOV * np.eye(
             self.n_nodes
         )
@@ -118,7 +130,7 @@ class DisplacementField:
 
     def at_points(self, nodes: FloatArray) -> FloatArray:
         """(points, 2): the field given by (nodes, 2) values, at the reference points."""
-        return np.asarray(np.einsum("pk,pkc->pc", self._weights, nodes[self._nodes]))
+        return np.asarray(self._interpolate @ nodes, dtype=np.float64)
 
     def fit(self, points: FloatArray, healthy: BoolArray) -> FieldFit:
         """The robust fit of one frame (see the module docstring)."""
@@ -126,7 +138,7 @@ class DisplacementField:
         weight = healthy.astype(np.float64)
         if self.relative and healthy.any():
             displacement = displacement - displacement[healthy].mean(axis=0)
-        nodes = self._solve(displacement, weight)
+        nodes = self._solve(displacement, weight, self._healthy_matrix(healthy))
         limit = np.inf
         for iteration in range(self.config.robust_iterations + 1):
             residual = displacement - self.at_points(nodes)
@@ -139,21 +151,33 @@ class DisplacementField:
             nodes = self._solve(displacement, weight)
         return FieldFit(nodes, residual, distance, limit)
 
-    def _solve(self, displacement: FloatArray, weight: FloatArray) -> FloatArray:
+    def _solve(
+        self, displacement: FloatArray, weight: FloatArray, lhs: FloatArray | None = None
+    ) -> FloatArray:
         """Weighted penalised least squares: (nodes, 2) displacements."""
+        if lhs is None:
+            lhs = self._normal_matrix(weight)
+        rhs = self._spread @ (displacement * weight[:, np.newaxis])
+        # LAPACK's Cholesky solve directly: the matrix is positive definite (the penalty sees
+        # to it), and at 64 x 64 numpy.linalg.solve's overhead costs more than the solve.
+        _, solved, info = lapack.dposv(lhs, rhs)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"field normal equations not positive definite ({info})")
+        return np.asarray(solved, dtype=np.float64)
+
+    def _normal_matrix(self, weight: FloatArray) -> FloatArray:
         n = self.n_nodes
         gram = np.bincount(
-            self._pairs.ravel(), (self._pair_weights * weight[:, np.newaxis]).ravel(), n * n
-        ).reshape(n, n)
-        spread = self._weights * weight[:, np.newaxis]
-        rhs = np.stack(
-            [
-                np.bincount(self._nodes.ravel(), (spread * displacement[:, [c]]).ravel(), n)
-                for c in (0, 1)
-            ],
-            axis=1,
+            self._pairs_flat, (self._pair_weights * weight[:, np.newaxis]).ravel(), n * n
         )
-        return np.asarray(np.linalg.solve(gram + self._penalty, rhs), dtype=np.float64)
+        return np.asarray(gram.reshape(n, n) + self._penalty, dtype=np.float64)
+
+    def _healthy_matrix(self, healthy: BoolArray) -> FloatArray:
+        """The first fit's normal matrix, kept while the set of healthy points stays the same."""
+        if self._healthy is None or not np.array_equal(healthy, self._healthy):
+            self._healthy = healthy.copy()
+            self._healthy_lhs = self._normal_matrix(healthy.astype(np.float64))
+        return self._healthy_lhs
 
 
 def _difference_gram(nx: int, ny: int) -> FloatArray:
