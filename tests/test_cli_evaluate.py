@@ -113,3 +113,25 @@ def test_save_model_needs_calibrate(
         str(tmp_path / "m"),
     ]
     assert "--calibrate" in _error_line(capsys, argv)
+
+
+@pytest.mark.parametrize(
+    ("flags", "features"),
+    [
+        (["--no-relative-features", "--no-clean"], "points"),  # the paper's features
+        (["--features", "field"], "field"),
+    ],
+)
+def test_feature_options_reach_the_saved_model(
+    stream_clips: list[Path], tmp_path: Path, flags: list[str], features: str
+) -> None:
+    from firmware_py.estimation.model_file import load_model
+
+    path = tmp_path / "m.npz"
+    argv = ["evaluate", *map(str, stream_clips), "--calibrate", "1", "--max-points", "200"]
+    assert main([*argv, *flags, "--save-model", str(path), "--json", str(tmp_path / "r.json")]) == 0
+    model = load_model(path)
+    assert model.features == features
+    assert model.relative_features == (features == "field")
+    assert (model.field is None) == (features == "points")
+    assert json.loads((tmp_path / "r.json").read_text())["rmse_deg"] < 5.0

@@ -18,7 +18,7 @@ from ..progress import ProgressBar
 from ..report import result_table
 from ..simulation import simulated_session
 from . import run as run_command
-from .evaluate import add_relative_features_argument
+from .evaluate import add_feature_arguments, feature_options
 
 # The quick default fits in about 2 minutes on 2 cores; --full is the paper as published
 # (5 trials of 18 cycles at 512x512, about 23,000 frames, tracked twice).
@@ -45,7 +45,7 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--full", action="store_true", help="18 cycles, 512x512, 1000 points")
     p.add_argument("--trials", type=int, default=5)
     p.add_argument("--seed", type=int, default=0)
-    add_relative_features_argument(p)
+    add_feature_arguments(p)
     p.add_argument("--no-loop", action="store_true", help="skip the firmware loop over CAN")
     p.add_argument("--cycles", type=int, help="override: target cycles per trial")
     p.add_argument("--size", type=int, help="override: frame side in px")
@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     session = simulated_session(args.trials, args.seed, shape["cycles"], shape["size"])
     config = EstimatorConfig(
         tracker=dataclasses.replace(TrackerConfig(), max_corners=shape["points"]),
-        relative_features=args.relative_features,
+        **feature_options(args),
     )
     scope = "the paper's protocol as published" if shape == FULL else "shortened; --full for all"
     print(

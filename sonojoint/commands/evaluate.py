@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any, Literal, cast
 
 from firmware_py.estimation.estimator import EstimatorConfig
+from firmware_py.estimation.field import FieldConfig
 from firmware_py.estimation.filters import FilterConfig, FilterKind, delay_s
 from firmware_py.estimation.model_file import SavedModel, save_model
 from firmware_py.estimation.protocols import ProtocolResult, frame_rate_hz, stream, within_trial
@@ -29,16 +30,41 @@ strictly causally, as the device would. --within-trial: the paper's protocol per
 """
 
 
-def add_relative_features_argument(p: argparse.ArgumentParser) -> None:
-    """`--relative-features` / `--no-relative-features`, shared by evaluate and demo."""
+def add_feature_arguments(p: argparse.ArgumentParser) -> None:
+    """How points become features (`--[no-]relative-features`, `--[no-]clean`, `--features`),
+    shared by evaluate and demo; `feature_options` turns them into EstimatorConfig fields."""
     p.add_argument(
         "--relative-features",
         action=argparse.BooleanOptionalAction,
         default=EstimatorConfig.relative_features,
         help="subtract the points' common translation each frame, so that probe slip and "
-        "common tracking drift are not read as angle (default: off, the paper's absolute "
-        "coordinates; see docs/drift.md)",
+        "common tracking drift are not read as angle (default: on; --no-relative-features "
+        "gives the paper's absolute coordinates; see docs/drift.md)",
     )
+    p.add_argument(
+        "--clean",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="clip each point's departure from a robust smooth displacement field, so that "
+        "points sliding off their tissue stop pulling the angle (default: on)",
+    )
+    p.add_argument(
+        "--features",
+        choices=["points", "field"],
+        default="points",
+        help="points: every point's x and y (default); field: the fitted field's node "
+        "displacements (better on long simulated sessions, worse on the real clips)",
+    )
+
+
+def feature_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The EstimatorConfig fields that `add_feature_arguments` set."""
+    field = FieldConfig() if args.clean or args.features == "field" else None
+    return {
+        "relative_features": args.relative_features,
+        "features": args.features,
+        "field": field,
+    }
 
 
 def parse_lambda(text: str) -> float | Literal["auto"]:
@@ -83,7 +109,7 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--cutoff-hz", type=float, default=3.0, help="filter cutoff (default 3 Hz)")
     p.add_argument("--period-s", type=float, help="movement period, for cycle trimming")
     p.add_argument("--max-points", type=int, default=TrackerConfig.max_corners)
-    add_relative_features_argument(p)
+    add_feature_arguments(p)
     p.add_argument("--json", type=Path, metavar="FILE", help="write the results as JSON")
     p.add_argument("--report", type=Path, metavar="DIR", help="write PNG figures")
     p.add_argument("--save-model", type=Path, metavar="FILE", help="save the calibrated model")
@@ -106,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
         tracker=dataclasses.replace(TrackerConfig(), max_corners=args.max_points),
         filter=filter_config if args.calibrate is not None else FilterConfig(),
         lam=args.lam,
-        relative_features=args.relative_features,
+        **feature_options(args),
     )
     total = sum(c.n_frames for c in clips)
     result: ProtocolResult
