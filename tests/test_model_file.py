@@ -164,3 +164,22 @@ def test_a_version_1_file_is_still_read(
     np.savez(path, **arrays)  # type: ignore[arg-type]
     loaded = load_model(path)
     assert loaded.tracker.refresh_age_s == TrackerConfig().refresh_age_s
+
+
+def test_a_version_2_file_reads_as_plain_point_features(
+    calibrated: tuple[Estimator, list[np.ndarray]], tmp_path: Path
+) -> None:
+    """Version 2 had no displacement field: such a file loads without cleaning."""
+    path = _saved(calibrated, tmp_path)
+    with np.load(path) as archive:
+        arrays = {name: archive[name] for name in archive.files}
+    header = json.loads(arrays.pop("header").tobytes())
+    del header["sha256"]
+    header["version"] = 2
+    del header["features"], header["field"]
+    header["sha256"] = _digest(arrays, header)
+    arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
+    np.savez(path, **arrays)  # type: ignore[arg-type]
+    loaded = load_model(path)
+    assert loaded.features == "points" and loaded.field is None
+    assert loaded.to_estimator().field is None
