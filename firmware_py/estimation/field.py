@@ -16,8 +16,9 @@ positions are fitted by a bilinear field on a grid of nodes over the points' bou
 
 The features are the nodes' x and y displacements (2 per node), optionally with the healthy
 points' common translation removed first (`relative`, as for point features). Each point
-touches four nodes, so the normal equations are assembled with `np.bincount` from 16 products
-per point instead of a dense (points x nodes) matrix: about 0.1 ms a pass at 1000 points.
+touches four nodes, so interpolation is a sparse matrix and the normal equations are assembled
+with `np.bincount` from 16 products per point; the first pass's matrix is kept while the set of
+healthy points stays the same. A frame (three passes) costs about 0.37 ms at 900 points.
 """
 
 from __future__ import annotations
@@ -83,27 +84,26 @@ class DisplacementField:
         ix, iy = tx.astype(np.intp), ty.astype(np.intp)
         fx, fy = tx - ix, ty - iy
         # Each point's four nodes and bilinear weights, (points, 4).
-        self._nodes: IntArray = np.stack(
+        nodes: IntArray = np.stack(
             [iy * nx + ix, iy * nx + ix + 1, (iy + 1) * nx + ix, (iy + 1) * nx + ix + 1], axis=1
         )
-        self._weights: FloatArray = np.stack(
+        weights: FloatArray = np.stack(
             [(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1
         )
-        # The same as a sparse (points x nodes) interpolation matrix, and its transpose.
-        rows = np.repeat(np.arange(len(self.reference)), 4)
-        shape = (len(self.reference), self.n_nodes)
+        n_points = len(self.reference)
+        # The sparse (points x nodes) interpolation matrix, and its transpose.
+        rows = np.repeat(np.arange(n_points), 4)
         self._interpolate = scipy.sparse.csr_matrix(
-            (self._weights.ravel(), (rows, self._nodes.ravel())), shape=shape
+            (weights.ravel(), (rows, nodes.ravel())), shape=(n_points, self.n_nodes)
         )
         self._spread = self._interpolate.T.tocsr()
-        # The 16 node pairs per point, flattened, for assembling the normal matrix.
+        # The 16 node pairs per point (flattened index into the normal matrix) and products.
         self._pairs: IntArray = (
-            self._nodes[:, :, np.newaxis] * self.n_nodes + self._nodes[:, np.newaxis, :]
-        ).reshape(len(self.reference), 16)
+            nodes[:, :, np.newaxis] * self.n_nodes + nodes[:, np.newaxis, :]
+        ).ravel()
         self._pair_weights: FloatArray = (
-            self._weights[:, :, np.newaxis] * self._weights[:, np.newaxis, :]
-        ).reshape(len(self.reference), 16)
-        self._pairs_flat = self._pairs.ravel()
+            weights[:, :, np.newaxis] * weights[:, np.newaxis, :]
+        ).reshape(n_points, 16)
         self._healthy: BoolArray | None = None
         self._healthy_lhs = np.zeros((self.n_nodes, self.n_nodes))
         self._penalty = config.smoothness * _difference_gram(nx, ny) + _TIKHONOV * np.eye(
@@ -167,9 +167,7 @@ class DisplacementField:
 
     def _normal_matrix(self, weight: FloatArray) -> FloatArray:
         n = self.n_nodes
-        gram = np.bincount(
-            self._pairs_flat, (self._pair_weights * weight[:, np.newaxis]).ravel(), n * n
-        )
+        gram = np.bincount(self._pairs, (self._pair_weights * weight[:, np.newaxis]).ravel(), n * n)
         return np.asarray(gram.reshape(n, n) + self._penalty, dtype=np.float64)
 
     def _healthy_matrix(self, healthy: BoolArray) -> FloatArray:
