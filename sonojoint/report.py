@@ -33,8 +33,9 @@ def result_table(result: ProtocolResult) -> str:
         )
     lines.append(summary)
     lines.append(
-        f"points found {result.points_found}, kept {result.points_kept}, lambda "
-        f"{result.lam:g}, {result.filter}, {result.frames_per_s:.0f} frames/s"
+        f"points found {result.points_found}, kept {result.points_kept}, "
+        f"{result.features}, lambda {result.lam:g}, {result.filter}, "
+        f"{result.frames_per_s:.0f} frames/s"
     )
     return "\n".join(lines)
 
@@ -60,6 +61,7 @@ def result_dict(result: ProtocolResult) -> dict[str, Any]:
         "lambda": result.lam,
         "frames_per_s": result.frames_per_s,
         "filter": result.filter,
+        "features": result.features,
         **result.extra,
     }
 

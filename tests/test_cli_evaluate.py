@@ -134,4 +134,8 @@ def test_feature_options_reach_the_saved_model(
     assert model.features == features
     assert model.relative_features == (features == "field")
     assert (model.field is None) == (features == "points")
-    assert json.loads((tmp_path / "r.json").read_text())["rmse_deg"] < 5.0
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["rmse_deg"] < 5.0
+    assert report["features"] == (
+        "absolute points" if features == "points" else "field features (relative, 8x8 nodes)"
+    )

@@ -345,6 +345,7 @@ def _within_trial_rows(
         float(np.median([r.lam for r in results])),
         sum(r.clips[0].n_frames for r in results) / seconds,
         results[0].filter,
+        features=results[0].features,
     )
     return merged, rows
 

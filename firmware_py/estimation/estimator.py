@@ -107,6 +107,15 @@ class EstimatorConfig:
     # tissue stop pulling the angle. None: no cleaning (field features then use the defaults).
     field: FieldConfig | None = dataclasses.field(default_factory=FieldConfig)
 
+    def describe_features(self) -> str:
+        """One line for reports, e.g. "relative points, cleaned (8x8 field)"."""
+        frame = "relative" if self.relative_features else "absolute"
+        settings = self.field or FieldConfig()
+        grid = f"{settings.grid_x}x{settings.grid_y}"
+        if self.features == "field":
+            return f"field features ({frame}, {grid} nodes)"
+        return f"{frame} points" + (f", cleaned ({grid} field)" if self.field else "")
+
     def field_map(self, reference: FloatArray) -> DisplacementField | None:
         """The field this configuration fits, around calibration mean positions `reference`."""
         if self.features == "points" and self.field is None:

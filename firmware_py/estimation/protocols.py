@@ -62,6 +62,7 @@ class ProtocolResult:
     frames_per_s: float
     filter: str
     extra: dict[str, float | int | str] = field(default_factory=dict)
+    features: str = "absolute points"  # EstimatorConfig.describe_features()
 
     def evaluated(self) -> list[ClipResult]:
         return [c for c in self.clips if c.role != "calibration"]
@@ -215,6 +216,7 @@ def within_trial(
         float(np.median(lams)),
         n_frames / elapsed,
         zerophase.describe(),
+        features=config.describe_features(),
     )
 
 
@@ -268,6 +270,7 @@ def stream(
         n_frames / elapsed,
         config.filter.describe(),
         {"n_calibrate": n_calibrate, "keyframes": len(calibrator.tracker.keyframes)},
+        features=config.describe_features(),
     )
     return result, estimator
 
