@@ -6,7 +6,9 @@ import json
 import os
 import stat
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -147,21 +149,31 @@ def test_saved_model_gets_the_umask_mode_not_mkstemps_0600(
     assert stat.S_IMODE(path.stat().st_mode) == 0o640
 
 
+def _as_older_version(path: Path, version: int, edit: Callable[[dict[str, Any]], None]) -> None:
+    """Rewrite a saved model as an older version would have written it: `edit` removes from
+    the header what that version did not have, and the checksum is made to match again."""
+    with np.load(path) as archive:
+        arrays = {name: archive[name] for name in archive.files}
+    header = json.loads(arrays.pop("header").tobytes())
+    del header["sha256"]
+    header["version"] = version
+    edit(header)
+    header["sha256"] = _digest(arrays, header)
+    arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
+    np.savez(path, **arrays)  # type: ignore[arg-type]
+
+
 def test_a_version_1_file_is_still_read(
     calibrated: tuple[Estimator, list[np.ndarray]], tmp_path: Path
 ) -> None:
     """Version 1 had no tracker refresh settings: such a file loads with their defaults."""
     path = _saved(calibrated, tmp_path)
-    with np.load(path) as archive:
-        arrays = {name: archive[name] for name in archive.files}
-    header = json.loads(arrays.pop("header").tobytes())
-    del header["sha256"]
-    header["version"] = 1
-    for name in ("refresh_age_s", "refresh_min_agree"):
-        del header["tracker"][name]
-    header["sha256"] = _digest(arrays, header)
-    arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
-    np.savez(path, **arrays)  # type: ignore[arg-type]
+
+    def without_refresh(header: dict[str, Any]) -> None:
+        for name in ("refresh_age_s", "refresh_min_agree"):
+            del header["tracker"][name]
+
+    _as_older_version(path, 1, without_refresh)
     loaded = load_model(path)
     assert loaded.tracker.refresh_age_s == TrackerConfig().refresh_age_s
 
@@ -171,15 +183,11 @@ def test_a_version_2_file_reads_as_plain_point_features(
 ) -> None:
     """Version 2 had no displacement field: such a file loads without cleaning."""
     path = _saved(calibrated, tmp_path)
-    with np.load(path) as archive:
-        arrays = {name: archive[name] for name in archive.files}
-    header = json.loads(arrays.pop("header").tobytes())
-    del header["sha256"]
-    header["version"] = 2
-    del header["features"], header["field"]
-    header["sha256"] = _digest(arrays, header)
-    arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
-    np.savez(path, **arrays)  # type: ignore[arg-type]
+
+    def without_field(header: dict[str, Any]) -> None:
+        del header["features"], header["field"]
+
+    _as_older_version(path, 2, without_field)
     loaded = load_model(path)
     assert loaded.features == "points" and loaded.field is None
     assert loaded.to_estimator().field is None

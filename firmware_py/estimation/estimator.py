@@ -297,9 +297,10 @@ class Estimator:
             points[self.kept] = self.slip.correct(points[self.kept].astype(np.float64))
         healthy = self.tracker.healthy[self.kept]
         features = self.features(points[self.kept].astype(np.float64), healthy)
-        if self.feature_kind == "points" and not np.array_equal(~healthy, self._active_lost):
-            self._active = self._model_without(~healthy)
-            self._active_lost = ~healthy
+        lost = ~healthy
+        if self.feature_kind == "points" and not np.array_equal(lost, self._active_lost):
+            self._active = self._model_without(lost)
+            self._active_lost = lost
         # The bare dot product: `predict`'s input checks cost 6x more than the product itself.
         angle = float(features @ self._active.weights_raw + self._active.intercept_deg)
         if self.filter_config.kind == "causal":
@@ -307,8 +308,7 @@ class Estimator:
             if self._filter is None:
                 self._filter = CausalFilter(self.filter_config.sos(self.fs_hz), (), angle)
             angle = self._filter.step(angle)
-        kept_healthy = int((self.tracker.healthy & self.kept).sum())
-        return Estimate(angle, kept_healthy, reacquired)
+        return Estimate(angle, int(healthy.sum()), reacquired)
 
     def features(self, kept_points: FloatArray, healthy: BoolArray) -> FloatArray:
         """The model's input from the kept points' positions and health (`estimate` uses it).
