@@ -43,44 +43,58 @@ TARGET_RATIO = 1.3
 
 FloatArray = npt.NDArray[np.float64]
 
-# name -> what differs from the default EstimatorConfig (the tracker is always the same).
+# name -> what differs from the default EstimatorConfig; "tracker": "long-session" gives the
+# configuration its own tracker (TrackerConfig.long_session), the others share the default one.
 CONFIGS: dict[str, dict[str, Any]] = {
     "default (relative, cleaned, lambda 10)": {},
     "absolute, lambda 10 (the paper's)": {"relative_features": False, "field": None},
     "relative, lambda 100": {"field": None, "lam": 100.0},
     "relative, cleaned, lambda 100": {"lam": 100.0},
     "field features, lambda 10": {"features": "field"},
+    "default, long-session tracker": {"tracker": "long-session"},
 }
 
 
 def _configs(points: int = POINTS) -> dict[str, EstimatorConfig]:
-    tracker = dataclasses.replace(TrackerConfig(), max_corners=points)
-    return {
-        name: dataclasses.replace(EstimatorConfig(tracker=tracker), **changes)
-        for name, changes in CONFIGS.items()
-    }
+    configs = {}
+    for name, changes in CONFIGS.items():
+        changes = dict(changes)
+        long_session = changes.pop("tracker", "default") == "long-session"
+        tracker = (
+            TrackerConfig.long_session(max_corners=points)
+            if long_session
+            else TrackerConfig(max_corners=points)
+        )
+        configs[name] = dataclasses.replace(EstimatorConfig(tracker=tracker), **changes)
+    return configs
 
 
 def _calibrate(recordings: Sequence[SimRecording], points: int = POINTS) -> dict[str, Estimator]:
-    """One calibration, one model per configuration, all on the same tracker."""
+    """One calibration per tracker setting; the models of one calibration share its tracker."""
     configs = _configs(points)
-    calibrator = Calibrator(next(iter(configs.values())))
-    for recording in recordings:
-        calibrator.add_recording(recording)
-    return {name: calibrator.fit(63.0, config) for name, config in configs.items()}
+    calibrators: dict[TrackerConfig, Calibrator] = {}
+    for config in configs.values():
+        if config.tracker not in calibrators:
+            calibrators[config.tracker] = calibrator = Calibrator(config)
+            for recording in recordings:
+                calibrator.add_recording(recording)
+    return {name: calibrators[config.tracker].fit(63.0, config) for name, config in configs.items()}
 
 
 def _estimate(
     estimators: dict[str, Estimator], frames: Iterable[GreyImage], t_s: FloatArray
 ) -> dict[str, FloatArray]:
-    """Every configuration's estimate of every frame; the shared tracker steps once a frame."""
-    first, *others = estimators.values()
+    """Every configuration's estimate of every frame; each shared tracker steps once a frame."""
     out: dict[str, list[float]] = {name: [] for name in estimators}
-    names = list(estimators)
+    stepping: dict[int, str] = {}  # one estimator per tracker steps it; the others only estimate
+    for name, estimator in estimators.items():
+        stepping.setdefault(id(estimator.tracker), name)
     for frame, t in zip(frames, t_s, strict=True):
-        out[names[0]].append(first.step(frame, float(t)).angle_deg)
-        for name, estimator in zip(names[1:], others, strict=True):
-            out[name].append(estimator.estimate().angle_deg)
+        for name in stepping.values():
+            out[name].append(estimators[name].step(frame, float(t)).angle_deg)
+        for name, estimator in estimators.items():
+            if stepping[id(estimator.tracker)] != name:
+                out[name].append(estimator.estimate().angle_deg)
     return {name: np.asarray(values) for name, values in out.items()}
 
 

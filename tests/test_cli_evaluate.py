@@ -139,3 +139,20 @@ def test_feature_options_reach_the_saved_model(
     assert report["features"] == (
         "absolute points" if features == "points" else "field features (relative, 8x8 nodes)"
     )
+
+
+def test_long_session_tracker_reaches_the_saved_model_and_the_report(
+    stream_clips: list[Path], tmp_path: Path
+) -> None:
+    from firmware_py.estimation.model_file import load_model
+    from firmware_py.estimation.tracking import TrackerConfig
+
+    path, report_path = tmp_path / "m.npz", tmp_path / "r.json"
+    argv = ["evaluate", *map(str, stream_clips), "--calibrate", "1", "--max-points", "200"]
+    assert (
+        main([*argv, "--long-session", "--save-model", str(path), "--json", str(report_path)]) == 0
+    )
+    assert load_model(path).tracker == TrackerConfig.long_session(max_corners=200)
+    report = json.loads(report_path.read_text())
+    assert report["features"].endswith("; long-session tracker")
+    assert report["rmse_deg"] < 5.0

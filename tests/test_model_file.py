@@ -191,3 +191,19 @@ def test_a_version_2_file_reads_as_plain_point_features(
     loaded = load_model(path)
     assert loaded.features == "points" and loaded.field is None
     assert loaded.to_estimator().field is None
+
+
+def test_a_version_3_file_reads_with_the_tracker_settings_it_lacked_off(
+    calibrated: tuple[Estimator, list[np.ndarray]], tmp_path: Path
+) -> None:
+    """Version 3 had no shift-free keyframe distance and no registration distance limit."""
+    path = _saved(calibrated, tmp_path)
+
+    def without_keyframe_settings(header: dict[str, Any]) -> None:
+        for name in ("shift_free_keyframes", "max_register_distance_px"):
+            del header["tracker"][name]
+
+    _as_older_version(path, 3, without_keyframe_settings)
+    loaded = load_model(path)
+    assert loaded.tracker.shift_free_keyframes is False
+    assert loaded.tracker.max_register_distance_px == 0.0

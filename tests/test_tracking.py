@@ -5,7 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from firmware_py.estimation.tracking import PointTracker, TrackerConfig
+from firmware_py.estimation.tracking import (
+    PointTracker,
+    TrackerConfig,
+    configuration_distances,
+)
 from hal.errors import InputError
 
 from .synthetic import texture, warp
@@ -115,3 +119,50 @@ def test_registration_against_a_keyframe_that_no_longer_matches_is_rejected() ->
     # Measured: 10 % of the points taken to false matches without the check, 3.7 % with it.
     assert np.mean(moved_px[0.0] > 0.5) > 0.05
     assert np.mean(moved_px[1.0] > 0.5) < 0.5 * np.mean(moved_px[0.0] > 0.5)
+
+
+def test_a_full_keyframe_store_thins_itself_and_still_covers_late_postures() -> None:
+    """Filling the store while calibrating doubles the spacing instead of freezing coverage."""
+    reference = texture(256)
+    config = TrackerConfig(max_corners=200, border_px=30, keyframe_spacing_px=1.0, max_keyframes=4)
+    tracker = PointTracker(reference, config)
+    start = tracker.points.copy()
+    counts = []
+    for dx in np.linspace(0.0, 12.0, 25):  # 0.5 px steps: one keyframe per 1 px at first
+        tracker.update(warp(reference, dx=float(dx))[0])
+        counts.append(len(tracker.keyframes))
+    assert max(counts) <= 4
+    assert tracker.keyframe_spacing_px == 2.0  # 12 px in 4 slots: doubled once
+    assert tracker.keyframes.images[0] is tracker.reference or np.array_equal(
+        tracker.keyframes.images[0], reference
+    )
+    np.testing.assert_array_equal(tracker.keyframes.points[0], start)
+    # The last posture (12 px) lies within the final spacing of a keyframe: still covered.
+    _, distance = tracker.keyframes.nearest_by_points(tracker.points, tracker.healthy)
+    assert distance <= tracker.keyframe_spacing_px
+
+
+def test_shift_free_keyframe_distance_ignores_a_common_translation() -> None:
+    rng = np.random.default_rng(0)
+    base = rng.uniform(20, 200, (50, 2)).astype(np.float32)
+    stretched = base.copy()
+    stretched[:, 0] = 110 + 1.05 * (base[:, 0] - 110)  # the same tissue, deformed
+    configurations = np.stack([base, stretched])
+    slid = base + np.float32(6.0)  # the first configuration, the probe slid by 6 px
+    healthy = np.ones(len(base), bool)
+    raw = configuration_distances(configurations, slid, healthy, shift_free=False)
+    free = configuration_distances(configurations, slid, healthy, shift_free=True)
+    assert raw[0] == pytest.approx(6.0, abs=1e-4)
+    assert free[0] == pytest.approx(0.0, abs=1e-4)
+    assert free[1] > 0.5
+
+
+def test_no_registration_from_a_keyframe_beyond_the_distance_limit() -> None:
+    reference = texture(256)
+    config = TrackerConfig(max_corners=200, border_px=30, max_register_distance_px=1.0)
+    tracker = PointTracker(reference, config)
+    tracker.learning = False
+    near = tracker.update(warp(reference, dx=0.5)[0])
+    far = tracker.update(warp(reference, dx=3.0)[0])
+    assert near.registered > 0
+    assert far.registered == 0 and tracker.far_frames == 1

@@ -108,13 +108,17 @@ class EstimatorConfig:
     field: FieldConfig | None = dataclasses.field(default_factory=FieldConfig)
 
     def describe_features(self) -> str:
-        """One line for reports, e.g. "relative points, cleaned (8x8 field)"."""
+        """One line for reports, e.g. "relative points, cleaned (8x8 field)" (and whether the
+        tracker has `TrackerConfig.long_session` settings)."""
         frame = "relative" if self.relative_features else "absolute"
         settings = self.field or FieldConfig()
         grid = f"{settings.grid_x}x{settings.grid_y}"
         if self.features == "field":
-            return f"field features ({frame}, {grid} nodes)"
-        return f"{frame} points" + (f", cleaned ({grid} field)" if self.field else "")
+            text = f"field features ({frame}, {grid} nodes)"
+        else:
+            text = f"{frame} points" + (f", cleaned ({grid} field)" if self.field else "")
+        long_session = TrackerConfig.long_session(max_corners=self.tracker.max_corners)
+        return text + ("; long-session tracker" if self.tracker == long_session else "")
 
     def field_map(self, reference: FloatArray) -> DisplacementField | None:
         """The field this configuration fits, around calibration mean positions `reference`."""

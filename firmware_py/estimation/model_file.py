@@ -48,9 +48,10 @@ from .ridge import RidgeModel
 from .tracking import Keyframes, PointTracker, TrackerConfig
 
 FORMAT = "sonojoint-model"
-# 2: tracker refresh settings, Cholesky-form downdate; 3: field features and point cleaning
+# 2: tracker refresh settings, Cholesky-form downdate; 3: field features and point cleaning;
+# 4: the tracker's shift-free keyframe distance and registration distance limit
 # (docs/formats.md).
-VERSION = 3
+VERSION = 4
 
 
 class ModelFileError(SonojointError):

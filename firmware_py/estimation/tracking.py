@@ -59,7 +59,16 @@ class TrackerConfig:
     # match of its own, and accepting those within max_disagreement_px ratchets points away.
     max_correction_spread_px: float = 0.0
     keyframe_spacing_px: float = 0.5  # new keyframe when farther than this from all others
-    max_keyframes: int = 128  # bounded memory (128 x 512x512 = 32 MiB); then reuse
+    # Registration only from a keyframe whose configuration is within this (mean px, common
+    # translation removed); farther, LK from it finds false matches within max_disagreement_px
+    # and ratchets the points away, so the frame keeps its frame-to-frame positions instead.
+    max_register_distance_px: float = 0.0
+    # Keyframe distance without the common translation of the points (a slipping probe moves
+    # them all alike; the keyframe that matters is the one at the same deformation).
+    shift_free_keyframes: bool = False
+    # Bounded memory (128 x 512x512 = 32 MiB). Full while calibrating: the spacing doubles and
+    # the store is thinned to it, so late postures still get keyframes.
+    max_keyframes: int = 128
     register_while_learning: bool = False  # on real clips registration helps only after calibration
     # After calibration, a keyframe older than this (s) whose registration agreed is re-taken
     # from the current frame at the registered positions (0 = never). Where speckle renews over
@@ -71,6 +80,23 @@ class TrackerConfig:
     fb_check: bool = False  # full forward-backward check each frame (slow; for comparison)
     fb_max_px: float = 1.0
 
+    @classmethod
+    def long_session(cls, **overrides: Any) -> TrackerConfig:
+        """Settings for sessions of many minutes, where the speckle renews (docs/drift.md).
+
+        Keyframes are matched without the common translation, registration only runs from a
+        keyframe within 1.5 px, and a keyframe whose registration agrees is re-taken after 30 s
+        so that it follows the speckle. Better on the simulator's long and full-size streams;
+        worse on the short real clips, whose test postures lie far from every keyframe, so that
+        the distance limit stops registration there. `overrides` replace any field.
+        """
+        settings: dict[str, Any] = {
+            "shift_free_keyframes": True,
+            "max_register_distance_px": 1.5,
+            "refresh_age_s": 30.0,
+        }
+        return cls(**(settings | overrides))
+
 
 def _thumbnail(image: GreyImage) -> npt.NDArray[np.float32]:
     small = cv2.resize(image, (THUMB_SIZE, THUMB_SIZE), interpolation=cv2.INTER_AREA)
@@ -78,6 +104,30 @@ def _thumbnail(image: GreyImage) -> npt.NDArray[np.float32]:
     vec -= vec.mean()
     norm = float(np.linalg.norm(vec))
     return vec / norm if norm > 0 else vec
+
+
+def configuration_distances(
+    configurations: npt.NDArray[np.float32],
+    points: Points,
+    healthy: BoolArray,
+    shift_free: bool,
+    out: npt.NDArray[np.float32] | None = None,
+) -> npt.NDArray[np.float32]:
+    """Mean |difference| (px) over the healthy points between `points` and each configuration.
+
+    `shift_free` removes each configuration's mean offset first. The weighted sum is one
+    matrix-vector product with 0/1 weights: indexing the healthy points out of every
+    configuration would copy them. `out` (same shape as `configurations`) is scratch space."""
+    n_healthy = int(healthy.sum())
+    diff = np.subtract(configurations, points, out=out)
+    if shift_free:
+        shift = np.einsum("knc,n->kc", diff, healthy.astype(np.float32)) / n_healthy
+        diff -= shift[:, None, :]
+    np.abs(diff, out=diff)
+    weights = np.repeat(healthy, 2).astype(np.float32)
+    distance = diff.reshape(len(diff), -1) @ weights
+    distance /= np.float32(2 * n_healthy)
+    return distance
 
 
 @dataclass
@@ -119,25 +169,40 @@ class Keyframes:
     def __len__(self) -> int:
         return len(self.images)
 
-    def nearest_by_points(self, points: Points, healthy: BoolArray) -> tuple[int, float]:
-        """Index of the keyframe whose configuration is closest, and the mean distance in px."""
-        n_healthy = int(healthy.sum())
-        if n_healthy == 0:
+    def nearest_by_points(
+        self, points: Points, healthy: BoolArray, shift_free: bool = False
+    ) -> tuple[int, float]:
+        """Index of the keyframe whose configuration is closest, and the mean distance in px.
+
+        `shift_free`: each keyframe's mean offset over the healthy points is removed first."""
+        if not healthy.any():
             return 0, float("inf")
-        # Mean |difference| over the healthy points as one matrix-vector product with 0/1
-        # weights: indexing the healthy points out of every keyframe would copy them each frame.
-        # The difference goes into a buffer kept between frames (it is 1 MB at 128 keyframes
-        # of 1000 points: a fresh one each frame costs more than the arithmetic).
+        # The difference goes into a buffer kept between frames (1 MB at 128 keyframes of 1000
+        # points: a fresh one each frame costs more than the arithmetic).
         count = len(self.images)
         if self._diff.shape[0] < count or self._diff.shape[1:] != points.shape:
             self._diff = np.empty_like(self._stack)
-        diff = self._diff[:count]
-        np.subtract(self._stack[:count], points, out=diff)
-        np.abs(diff, out=diff)
-        weights = np.repeat(healthy, 2).astype(np.float32)
-        distance = diff.reshape(count, -1) @ weights / (2 * n_healthy)
+        distance = configuration_distances(
+            self.points, points, healthy, shift_free, out=self._diff[:count]
+        )
         best = int(np.argmin(distance))
         return best, float(distance[best])
+
+    def thin(self, spacing_px: float, healthy: BoolArray, shift_free: bool) -> None:
+        """Keep the first keyframe and each later one farther than `spacing_px` from all kept.
+
+        Greedy in the order they were taken, so the reference (keyframe 0) always stays."""
+        configurations = self.points
+        keep = [0]
+        for index in range(1, len(self.images)):
+            kept = configurations[keep]
+            distance = configuration_distances(kept, configurations[index], healthy, shift_free)
+            if distance.min() > spacing_px:
+                keep.append(index)
+        self._stack[: len(keep)] = configurations[keep]
+        self.images = [self.images[i] for i in keep]
+        self.thumbs = [self.thumbs[i] for i in keep]
+        self.taken_s = [self.taken_s[i] for i in keep]
 
     def nearest_by_look(self, image: GreyImage) -> int:
         """Index of the keyframe that looks most like `image` (normalised correlation)."""
@@ -199,6 +264,9 @@ class PointTracker:
         self._restored = False
         self.refreshes = 0  # keyframes re-taken since start
         self.disagreements = 0  # registrations rejected since start: a tracking-quality signal
+        self.far_frames = 0  # frames not registered: no keyframe near enough
+        # Doubles each time the keyframe store fills while learning (TrackerConfig.max_keyframes).
+        self.keyframe_spacing_px = config.keyframe_spacing_px
         self._register_criteria = (
             cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
             config.register_iterations,
@@ -261,15 +329,22 @@ class PointTracker:
         if not (self.learning or registering):
             self.points, self.healthy = moved, healthy
             return TrackStep(self.n_healthy, -1, False, 0)
-        index, distance = self.keyframes.nearest_by_points(moved, healthy)
+        index, distance = self.keyframes.nearest_by_points(moved, healthy, c.shift_free_keyframes)
         registered = 0
-        if (
-            self.learning
-            and distance > c.keyframe_spacing_px
-            and len(self.keyframes) < c.max_keyframes
-        ):
+        if self.learning and distance > self.keyframe_spacing_px:
+            while len(self.keyframes) >= c.max_keyframes:
+                # Full: double the spacing and thin the store to it, so that the rest of the
+                # calibration's postures still get keyframes within the same memory.
+                self.keyframe_spacing_px *= 2
+                self.keyframes.thin(self.keyframe_spacing_px, healthy, c.shift_free_keyframes)
+                index, distance = self.keyframes.nearest_by_points(
+                    moved, healthy, c.shift_free_keyframes
+                )
+        if self.learning and distance > self.keyframe_spacing_px:
             self.keyframes.add(frame, moved, self._now_s)
             index = len(self.keyframes) - 1
+        elif registering and 0 < c.max_register_distance_px < distance:
+            self.far_frames += 1
         elif registering:
             share = np.arange(self._frame_index % c.register_share, self.n_points, c.register_share)
             share = share[healthy[share]]

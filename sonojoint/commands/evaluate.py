@@ -57,6 +57,25 @@ def add_feature_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_tracker_arguments(p: argparse.ArgumentParser) -> None:
+    """`--long-session`, shared by evaluate and demo (see `tracker_config`)."""
+    p.add_argument(
+        "--long-session",
+        action="store_true",
+        help="tracker settings for sessions of many minutes: keyframes matched without the "
+        "common translation, no registration from a keyframe farther than 1.5 px, keyframes "
+        "re-taken after 30 s (better on the simulator's long and full-size streams, worse on "
+        "the short real clips; docs/drift.md)",
+    )
+
+
+def tracker_config(args: argparse.Namespace, max_corners: int) -> TrackerConfig:
+    """The TrackerConfig that `add_tracker_arguments` chose, with at most `max_corners` points."""
+    if args.long_session:
+        return TrackerConfig.long_session(max_corners=max_corners)
+    return TrackerConfig(max_corners=max_corners)
+
+
 def feature_options(args: argparse.Namespace) -> dict[str, Any]:
     """The EstimatorConfig fields that `add_feature_arguments` set."""
     field = FieldConfig() if args.clean or args.features == "field" else None
@@ -110,6 +129,7 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--period-s", type=float, help="movement period, for cycle trimming")
     p.add_argument("--max-points", type=int, default=TrackerConfig.max_corners)
     add_feature_arguments(p)
+    add_tracker_arguments(p)
     p.add_argument("--json", type=Path, metavar="FILE", help="write the results as JSON")
     p.add_argument("--report", type=Path, metavar="DIR", help="write PNG figures")
     p.add_argument("--save-model", type=Path, metavar="FILE", help="save the calibrated model")
@@ -129,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("the stream protocol is causal: use --filter none or causal")
     filter_config = FilterConfig(kind=cast(FilterKind, kind), cutoff_hz=args.cutoff_hz)
     config = EstimatorConfig(
-        tracker=dataclasses.replace(TrackerConfig(), max_corners=args.max_points),
+        tracker=tracker_config(args, args.max_points),
         filter=filter_config if args.calibrate is not None else FilterConfig(),
         lam=args.lam,
         **feature_options(args),
