@@ -211,6 +211,8 @@ VARIANTS: dict[str, TrackerConfig] = {
     # The two cuts of the registration that bench/profile_runtime projects to reach 1.3x.
     "e_register_level_0": TrackerConfig(register_level=0),
     "f_register_share_8": TrackerConfig(register_share=8),
+    # Shift-free keyframe search, registration only from near keyframes, refresh (docs/drift.md).
+    "g_long_session": TrackerConfig.long_session(),
 }
 BASELINE = "bare_lk"
 TARGET_RATIO = 1.3

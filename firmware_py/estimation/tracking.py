@@ -4,8 +4,9 @@ Frame-to-frame LK alone drifts (a few pixels per movement cycle on real muscle),
 bridge a pause in the recording or a probe put back on the skin. So the tracker keeps
 *keyframes*: images with the point positions it had in them. A new keyframe is stored whenever
 the point configuration is farther than `keyframe_spacing_px` from every stored one (so periodic
-movement reuses them instead of piling them up), and each frame a rotating share of the points
-is re-registered by LK from the nearest keyframe, starting from the frame-to-frame estimate.
+movement reuses them instead of piling them up; a full store doubles the spacing and thins
+itself, so that the whole calibration stays covered), and each frame a rotating share of the
+points is re-registered by LK from the nearest keyframe, starting from the frame-to-frame estimate.
 That pins the coordinates to what they were at the same posture during calibration, which is
 what the regression learned. A jump in time (or an explicit request) re-acquires every point
 from the keyframe that looks most like the new frame.
