@@ -166,3 +166,20 @@ def test_no_registration_from_a_keyframe_beyond_the_distance_limit() -> None:
     far = tracker.update(warp(reference, dx=3.0)[0])
     assert near.registered > 0
     assert far.registered == 0 and tracker.far_frames == 1
+
+
+def test_after_a_reacquire_on_its_own_the_next_frame_is_tracked_from_that_frame() -> None:
+    """Start-up registration calls `reacquire` directly; the next `update` must track from
+    the re-acquired frame, not from the image the tracker saw before it."""
+    reference = texture(256)
+    config = TrackerConfig(max_corners=200, border_px=30)
+    calibrated = PointTracker(reference, config)
+    restored = PointTracker.from_keyframes(calibrated.keyframes, config)
+    start = restored.keyframes.points[0]
+    first, _ = warp(reference, dx=4.0, dy=-3.0)
+    second, matrix = warp(reference, dx=5.0, dy=-2.5)
+    restored.reacquire(first)
+    np.testing.assert_allclose(np.median(restored.points - start, axis=0), [4.0, -3.0], atol=0.05)
+    restored.update(second)
+    error = np.linalg.norm(restored.points - _expected(start, matrix), axis=1)
+    assert np.median(error[restored.healthy]) < 0.1

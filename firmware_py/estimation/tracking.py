@@ -310,11 +310,16 @@ class PointTracker:
         return best > float(_thumbnail(self._previous) @ thumb)
 
     def reacquire(self, frame: GreyImage) -> TrackStep:
-        """Find every point again from the keyframe that looks most like `frame`."""
+        """Find every point again from the keyframe that looks most like `frame`.
+
+        `frame` becomes the previous frame, so that the next `update` tracks from it: called
+        on its own (start-up registration), it must not leave frame-to-frame LK starting from
+        an older image with points placed for this one."""
         index = self.keyframes.nearest_by_look(frame)
         moved, ok = self._lk_pass(self.keyframes.images[index], frame, self.keyframes.points[index])
         self.points = moved
         self.healthy = ok & self._inside(moved)
+        self._previous = frame
         return TrackStep(self.n_healthy, index, True, self.n_points)
 
     def _follow(self, frame: GreyImage) -> TrackStep:
