@@ -163,21 +163,6 @@ def _as_older_version(path: Path, version: int, edit: Callable[[dict[str, Any]],
     np.savez(path, **arrays)  # type: ignore[arg-type]
 
 
-def test_a_version_1_file_is_still_read(
-    calibrated: tuple[Estimator, list[np.ndarray]], tmp_path: Path
-) -> None:
-    """Version 1 had no tracker refresh settings: such a file loads with their defaults."""
-    path = _saved(calibrated, tmp_path)
-
-    def without_refresh(header: dict[str, Any]) -> None:
-        for name in ("refresh_age_s", "refresh_min_agree"):
-            del header["tracker"][name]
-
-    _as_older_version(path, 1, without_refresh)
-    loaded = load_model(path)
-    assert loaded.tracker.refresh_age_s == TrackerConfig().refresh_age_s
-
-
 def test_a_version_2_file_reads_as_plain_point_features(
     calibrated: tuple[Estimator, list[np.ndarray]], tmp_path: Path
 ) -> None:
@@ -193,17 +178,28 @@ def test_a_version_2_file_reads_as_plain_point_features(
     assert loaded.to_estimator().field is None
 
 
-def test_a_version_3_file_reads_with_the_tracker_settings_it_lacked_off(
-    calibrated: tuple[Estimator, list[np.ndarray]], tmp_path: Path
+@pytest.mark.parametrize(
+    ("version", "missing"),
+    [
+        (1, ("refresh_age_s", "refresh_min_agree")),
+        (3, ("shift_free_keyframes", "max_register_distance_px")),
+    ],
+)
+def test_an_older_file_reads_with_the_defaults_of_the_tracker_settings_it_lacked(
+    calibrated: tuple[Estimator, list[np.ndarray]],
+    tmp_path: Path,
+    version: int,
+    missing: tuple[str, ...],
 ) -> None:
-    """Version 3 had no shift-free keyframe distance and no registration distance limit."""
+    """Version 1 had no keyframe refresh, version 3 no shift-free keyframe distance and no
+    registration distance limit: such files load with those settings' defaults (all off)."""
     path = _saved(calibrated, tmp_path)
 
-    def without_keyframe_settings(header: dict[str, Any]) -> None:
-        for name in ("shift_free_keyframes", "max_register_distance_px"):
+    def without(header: dict[str, Any]) -> None:
+        for name in missing:
             del header["tracker"][name]
 
-    _as_older_version(path, 3, without_keyframe_settings)
+    _as_older_version(path, version, without)
     loaded = load_model(path)
-    assert loaded.tracker.shift_free_keyframes is False
-    assert loaded.tracker.max_register_distance_px == 0.0
+    for name in missing:
+        assert getattr(loaded.tracker, name) == getattr(TrackerConfig(), name)

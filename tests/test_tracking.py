@@ -133,9 +133,7 @@ def test_a_full_keyframe_store_thins_itself_and_still_covers_late_postures() -> 
         counts.append(len(tracker.keyframes))
     assert max(counts) <= 4
     assert tracker.keyframe_spacing_px == 2.0  # 12 px in 4 slots: doubled once
-    assert tracker.keyframes.images[0] is tracker.reference or np.array_equal(
-        tracker.keyframes.images[0], reference
-    )
+    np.testing.assert_array_equal(tracker.keyframes.images[0], reference)
     np.testing.assert_array_equal(tracker.keyframes.points[0], start)
     # The last posture (12 px) lies within the final spacing of a keyframe: still covered.
     _, distance = tracker.keyframes.nearest_by_points(tracker.points, tracker.healthy)
@@ -157,15 +155,32 @@ def test_shift_free_keyframe_distance_ignores_a_common_translation() -> None:
     assert free[1] > 0.5
 
 
-def test_no_registration_from_a_keyframe_beyond_the_distance_limit() -> None:
+@pytest.mark.parametrize("shift_free", [False, True])
+def test_no_registration_from_a_keyframe_beyond_the_distance_limit(shift_free: bool) -> None:
+    """A 3 px slide of the whole view is far from the only keyframe, unless the keyframe
+    distance leaves the common translation out."""
     reference = texture(256)
-    config = TrackerConfig(max_corners=200, border_px=30, max_register_distance_px=1.0)
+    config = TrackerConfig(
+        max_corners=200, border_px=30, max_register_distance_px=1.0, shift_free_keyframes=shift_free
+    )
     tracker = PointTracker(reference, config)
     tracker.learning = False
     near = tracker.update(warp(reference, dx=0.5)[0])
-    far = tracker.update(warp(reference, dx=3.0)[0])
+    slid = tracker.update(warp(reference, dx=3.0)[0])
     assert near.registered > 0
-    assert far.registered == 0 and tracker.far_frames == 1
+    if shift_free:
+        assert slid.registered > 0 and tracker.far_frames == 0
+    else:
+        assert slid.registered == 0 and tracker.far_frames == 1
+
+
+def test_a_store_of_one_keyframe_stays_one() -> None:
+    """Thinning keeps keyframe 0, so a full store of one cannot make room: no new keyframes."""
+    reference = texture(256)
+    tracker = PointTracker(reference, TrackerConfig(max_corners=200, max_keyframes=1))
+    for dx in (1.0, 2.0, 3.0):
+        tracker.update(warp(reference, dx=dx)[0])
+    assert len(tracker.keyframes) == 1
 
 
 def test_after_a_reacquire_on_its_own_the_next_frame_is_tracked_from_that_frame() -> None:

@@ -338,15 +338,20 @@ class PointTracker:
         index, distance = self.keyframes.nearest_by_points(moved, healthy, c.shift_free_keyframes)
         registered = 0
         if self.learning and distance > self.keyframe_spacing_px:
-            while len(self.keyframes) >= c.max_keyframes:
-                # Full: double the spacing and thin the store to it, so that the rest of the
-                # calibration's postures still get keyframes within the same memory.
+            # Full: double the spacing and thin the store to it, so that the rest of the
+            # calibration's postures still get keyframes within the same memory. (Thinning
+            # always keeps keyframe 0, so a store of one never makes room.)
+            while len(self.keyframes) >= c.max_keyframes > 1:
                 self.keyframe_spacing_px *= 2
                 self.keyframes.thin(self.keyframe_spacing_px, healthy, c.shift_free_keyframes)
                 index, distance = self.keyframes.nearest_by_points(
                     moved, healthy, c.shift_free_keyframes
                 )
-        if self.learning and distance > self.keyframe_spacing_px:
+        if (
+            self.learning
+            and distance > self.keyframe_spacing_px
+            and len(self.keyframes) < c.max_keyframes
+        ):
             self.keyframes.add(frame, moved, self._now_s)
             index = len(self.keyframes) - 1
         elif registering and 0 < c.max_register_distance_px < distance:
