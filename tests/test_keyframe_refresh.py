@@ -108,3 +108,36 @@ def test_refresh_keeps_points_nearer_their_tissue_while_speckle_renews() -> None
     # Measured: 1.84 px without, 1.34 px with; 5012 and 185 registrations rejected.
     assert with_refresh < 0.8 * without
     assert rejected_with < 0.1 * rejected_without
+
+
+EXPIRING = dataclasses.replace(CONFIG, refresh_age_s=0.0, expire_age_s=0.5, register_share=1)
+
+
+def test_an_expired_keyframe_is_retaken_at_the_frame_to_frame_positions_unregistered() -> None:
+    reference = texture(256)
+    tracker = PointTracker(reference, EXPIRING, t_s=0.0)
+    tracker.learning = False
+    moved = warp(reference, dx=0.3)[0]
+    step = tracker.update(moved, t_s=1.0)  # keyframe 0 is 1 s old: it expires on this frame
+    assert (tracker.expiries, step.registered) == (1, 0)
+    np.testing.assert_array_equal(tracker.keyframes.images[0], moved)
+    np.testing.assert_array_equal(tracker.keyframes.points[0], tracker.points)
+    assert tracker.keyframes.taken_s[0] == pytest.approx(1.0)
+    step = tracker.update(moved, t_s=1.0 + 1 / 63)  # young again: registered from
+    assert (tracker.expiries, step.registered) == (1, tracker.n_healthy)
+
+
+def test_no_expiry_while_learning_young_or_switched_off() -> None:
+    reference = texture(256)
+    moved = warp(reference, dx=0.3)[0]
+    for config, learning, t_s in (
+        (EXPIRING, True, 1.0),  # calibration: keyframes are what the regression learns
+        (EXPIRING, False, 0.1),  # young keyframe
+        (dataclasses.replace(EXPIRING, expire_age_s=0.0), False, 1.0),  # off
+    ):
+        tracker = PointTracker(reference, config, t_s=0.0)
+        tracker.learning = learning
+        tracker.config = dataclasses.replace(config, register_while_learning=True)
+        tracker.update(moved, t_s=t_s)
+        assert tracker.expiries == 0
+        assert not np.array_equal(tracker.keyframes.images[0], moved)

@@ -183,6 +183,7 @@ def test_a_version_2_file_reads_as_plain_point_features(
     [
         (1, ("refresh_age_s", "refresh_min_agree")),
         (3, ("shift_free_keyframes", "max_register_distance_px")),
+        (4, ("expire_age_s",)),
     ],
 )
 def test_an_older_file_reads_with_the_defaults_of_the_tracker_settings_it_lacked(
@@ -192,7 +193,8 @@ def test_an_older_file_reads_with_the_defaults_of_the_tracker_settings_it_lacked
     missing: tuple[str, ...],
 ) -> None:
     """Version 1 had no keyframe refresh, version 3 no shift-free keyframe distance and no
-    registration distance limit: such files load with those settings' defaults (all off)."""
+    registration distance limit, version 4 no keyframe expiry: such files load with those
+    settings' defaults (all off)."""
     path = _saved(calibrated, tmp_path)
 
     def without(header: dict[str, Any]) -> None:

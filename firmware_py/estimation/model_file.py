@@ -49,9 +49,9 @@ from .tracking import Keyframes, PointTracker, TrackerConfig
 
 FORMAT = "sonojoint-model"
 # 2: tracker refresh settings, Cholesky-form downdate; 3: field features and point cleaning;
-# 4: the tracker's shift-free keyframe distance and registration distance limit
-# (docs/formats.md).
-VERSION = 4
+# 4: the tracker's shift-free keyframe distance and registration distance limit; 5: keyframe
+# expiry (docs/formats.md).
+VERSION = 5
 
 
 class ModelFileError(SonojointError):

@@ -77,6 +77,12 @@ class TrackerConfig:
     # keyframes stay good and re-taking them costs accuracy, so it is off (docs/drift.md).
     refresh_age_s: float = 0.0
     refresh_min_agree: float = 0.9  # share of the registered points that must agree to refresh
+    # After calibration, a keyframe older than this (s) is never registered from: where speckle
+    # renews, LK from a keyframe a minute old lands no nearer the tissue than where it started,
+    # and the false matches it finds within max_disagreement_px ratchet the points away
+    # (docs/drift.md). The next frame that would use it re-takes it instead, from the current
+    # frame at the frame-to-frame positions (0 = never: the real clips' keyframes stay good).
+    expire_age_s: float = 0.0
     gap_s: float = 0.1  # a pause longer than this between frames triggers re-acquisition
     fb_check: bool = False  # full forward-backward check each frame (slow; for comparison)
     fb_max_px: float = 1.0
@@ -86,15 +92,18 @@ class TrackerConfig:
         """Settings for sessions of many minutes, where the speckle renews (docs/drift.md).
 
         Keyframes are matched without the common translation, registration only runs from a
-        keyframe within 1.5 px, and a keyframe whose registration agrees is re-taken after 30 s
-        so that it follows the speckle. Better on the simulator's long and full-size streams;
-        worse on the short real clips, whose test postures lie far from every keyframe, so that
-        the distance limit stops registration there. `overrides` replace any field.
+        keyframe within 1.5 px, a keyframe whose registration agrees is re-taken after 30 s so
+        that it follows the speckle, and one still not re-taken at 60 s expires (it is re-taken
+        at the frame-to-frame positions, never registered from). Better on the simulator's
+        long and full-size streams; worse on the short real clips, whose test postures lie far
+        from every keyframe, so that the distance limit stops registration there. `overrides`
+        replace any field.
         """
         settings: dict[str, Any] = {
             "shift_free_keyframes": True,
             "max_register_distance_px": 1.5,
             "refresh_age_s": 30.0,
+            "expire_age_s": 60.0,
         }
         return cls(**(settings | overrides))
 
@@ -266,6 +275,7 @@ class PointTracker:
         self.refreshes = 0  # keyframes re-taken since start
         self.disagreements = 0  # registrations rejected since start: a tracking-quality signal
         self.far_frames = 0  # frames not registered: no keyframe near enough
+        self.expiries = 0  # keyframes re-taken because they expired (TrackerConfig.expire_age_s)
         # Doubles each time the keyframe store fills while learning (TrackerConfig.max_keyframes).
         self.keyframe_spacing_px = config.keyframe_spacing_px
         self._register_criteria = (
@@ -356,6 +366,9 @@ class PointTracker:
             index = len(self.keyframes) - 1
         elif registering and 0 < c.max_register_distance_px < distance:
             self.far_frames += 1
+        elif registering and self._older_than(index, c.expire_age_s):
+            self.keyframes.replace(index, frame, moved, self._now_s)
+            self.expiries += 1
         elif registering:
             share = np.arange(self._frame_index % c.register_share, self.n_points, c.register_share)
             share = share[healthy[share]]
@@ -373,7 +386,8 @@ class PointTracker:
                 moved[share[agree]] = target[agree]
                 n_agree = int(agree.sum())
                 self.disagreements += len(share) - n_agree
-                if self._stale(index) and n_agree >= c.refresh_min_agree * len(share):
+                agreed = n_agree >= c.refresh_min_agree * len(share)
+                if agreed and self._older_than(index, c.refresh_age_s):
                     self.keyframes.replace(index, frame, moved, self._now_s)
                     self.refreshes += 1
         self.points = moved
@@ -392,13 +406,12 @@ class PointTracker:
             level=self.config.register_level,
         )
 
-    def _stale(self, index: int) -> bool:
-        """Is keyframe `index` old enough to be re-taken (never during calibration)?"""
-        age_limit = self.config.refresh_age_s
+    def _older_than(self, index: int, age_limit_s: float) -> bool:
+        """Is keyframe `index` older than `age_limit_s` (0 = never; never during calibration)?"""
         return (
-            age_limit > 0
+            age_limit_s > 0
             and not self.learning
-            and self._now_s - self.keyframes.taken_s[index] > age_limit
+            and self._now_s - self.keyframes.taken_s[index] > age_limit_s
         )
 
     def _lk_pass(
