@@ -44,7 +44,9 @@ TARGET_RATIO = 1.3
 FloatArray = npt.NDArray[np.float64]
 
 # name -> what differs from the default EstimatorConfig; "tracker": "long-session" gives the
-# configuration its own tracker (TrackerConfig.long_session), the others share the default one.
+# configuration the long-session tracker (TrackerConfig.long_session, one shared by all that ask
+# for it), the others share the default one; "settings": "long-session" starts from
+# EstimatorConfig.long_session (that tracker, the common scale, its lambda) instead.
 CONFIGS: dict[str, dict[str, Any]] = {
     "default (relative, cleaned, lambda 10)": {},
     "absolute, lambda 10 (the paper's)": {"relative_features": False, "field": None},
@@ -52,6 +54,7 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "relative, cleaned, lambda 100": {"lam": 100.0},
     "field features, lambda 10": {"features": "field"},
     "default, long-session tracker": {"tracker": "long-session"},
+    "long-session settings (common scale)": {"settings": "long-session"},
 }
 
 
@@ -59,6 +62,9 @@ def _configs(points: int = POINTS) -> dict[str, EstimatorConfig]:
     configs = {}
     for name, changes in CONFIGS.items():
         changes = dict(changes)
+        if changes.pop("settings", "default") == "long-session":
+            configs[name] = EstimatorConfig.long_session(points, **changes)
+            continue
         long_session = changes.pop("tracker", "default") == "long-session"
         tracker = (
             TrackerConfig.long_session(max_corners=points)

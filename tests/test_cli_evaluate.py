@@ -141,9 +141,10 @@ def test_feature_options_reach_the_saved_model(
     )
 
 
-def test_long_session_tracker_reaches_the_saved_model_and_the_report(
+def test_long_session_settings_reach_the_saved_model_and_the_report(
     stream_clips: list[Path], tmp_path: Path
 ) -> None:
+    from firmware_py.estimation.estimator import LONG_SESSION_LAMBDA
     from firmware_py.estimation.model_file import load_model
     from firmware_py.estimation.tracking import TrackerConfig
 
@@ -152,7 +153,14 @@ def test_long_session_tracker_reaches_the_saved_model_and_the_report(
     assert (
         main([*argv, "--long-session", "--save-model", str(path), "--json", str(report_path)]) == 0
     )
-    assert load_model(path).tracker == TrackerConfig.long_session(max_corners=200)
+    model = load_model(path)
+    assert model.tracker == TrackerConfig.long_session(max_corners=200)
+    assert model.ridge.lam == LONG_SESSION_LAMBDA
+    assert len(set(model.ridge.feature_std[model.ridge.kept])) == 1  # one common scale
     report = json.loads(report_path.read_text())
-    assert report["features"].endswith("; long-session tracker")
+    assert report["features"].endswith(", common scale; long-session tracker")
+    assert report["lambda"] == LONG_SESSION_LAMBDA
     assert report["rmse_deg"] < 5.0
+    # An explicit --lam wins over the long-session lambda.
+    assert main([*argv, "--long-session", "--lam", "3", "--json", str(report_path)]) == 0
+    assert json.loads(report_path.read_text())["lambda"] == 3.0

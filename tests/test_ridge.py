@@ -277,6 +277,27 @@ def test_without_features_equals_refit_on_kept_columns(n: int, p: int, lam: obje
     assert np.allclose(restored.weights_z, model.weights_z, rtol=1e-12, atol=0)
 
 
+@pytest.mark.parametrize(("n", "p"), SHAPES)
+def test_common_scale_penalises_every_raw_weight_alike(n: int, p: int) -> None:
+    """One pooled scale s for every feature: the raw weights solve
+    (Xc^T Xc + lam s^2 I) w = Xc^T yc, s^2 the mean of the features' variances; and the
+    downdate keeps that scale (the model refit without the lost features, same s)."""
+    X, y = make_data(n, p, seed=5)
+    lam = 2.5
+    model = fit_ridge(X, y, lam, common_scale=True, keep_downdate=True)
+    Xc, yc = X - X.mean(0), y - y.mean()
+    s2 = float(np.mean(X.var(0)))
+    direct = np.linalg.solve(Xc.T @ Xc + lam * s2 * np.eye(p), Xc.T @ yc)
+    assert rel_err(model.weights_raw, direct) < 1e-8
+    keep = np.ones(p, dtype=bool)
+    keep[[0, 3, 7]] = False
+    Xk = Xc[:, keep]
+    refit = np.linalg.solve(Xk.T @ Xk + lam * s2 * np.eye(int(keep.sum())), Xk.T @ yc)
+    assert rel_err(model.without_features(keep).weights_raw[keep], refit) < 1e-8
+    # Each feature on its own scale (the default) is a different fit.
+    assert rel_err(fit_ridge(X, y, lam).weights_raw, direct) > 1e-3
+
+
 def test_without_features_needs_the_downdate_factor() -> None:
     X, y = make_data(20, 5)
     with pytest.raises(RidgeInputError, match="keep_downdate"):
@@ -398,3 +419,23 @@ def test_fit_is_accurate_on_low_rank_features() -> None:
     pred = model.predict(X[450:])
     assert rmse(y[450:], pred) < 2.0
     assert r2(y[450:], pred) > 0.98
+
+
+def test_common_scale_keeps_a_barely_moving_feature_from_amplifying_its_drift() -> None:
+    """Why the long-session settings use one scale: a point that barely moves during
+    calibration but follows the angle gets, on its own z-scale, a raw weight of degrees per
+    hundredth of a pixel, so tracking drift on it (a pixel, say) reads as a large angle."""
+    rng = np.random.default_rng(2)
+    n = 600
+    angle = 30.0 * np.sin(2 * np.pi * np.arange(n) / 250.0)
+    moving = angle[:, None] / 10 + rng.standard_normal((n, 20))  # px, noisy trackers
+    still = angle[:, None] / 3000 + 0.001 * rng.standard_normal((n, 1))  # 0.01 px of motion
+    X = np.hstack([moving, still]) + 100.0
+    drift = np.zeros(21)
+    drift[-1] = 1.0  # one pixel of drift on the still point
+    jump = {
+        common: abs(float(fit_ridge(X, angle, 10.0, common_scale=common).weights_raw @ drift))
+        for common in (False, True)
+    }
+    assert jump[False] > 100.0  # hundreds of degrees from its own scale
+    assert jump[True] < 0.1 * jump[False]

@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -26,6 +26,9 @@ from .tracking import BoolArray, PointTracker, TrackerConfig
 
 FloatArray = npt.NDArray[np.float64]
 FeatureKind = Literal["points", "field"]
+# Lambda of the long-session settings (EstimatorConfig.long_session): on the common scale, the
+# smallest of 10, 100 and 1000 that holds the simulator's long sessions (docs/drift.md).
+LONG_SESSION_LAMBDA = 1000.0
 
 
 def point_features(
@@ -106,10 +109,32 @@ class EstimatorConfig:
     # departure from the field is clipped at the Huber limit, so points sliding off their
     # tissue stop pulling the angle. None: no cleaning (field features then use the defaults).
     field: FieldConfig | None = dataclasses.field(default_factory=FieldConfig)
+    # Scale every feature by one standard deviation pooled over all of them, instead of each
+    # by its own, so that lambda penalises the weights in pixels alike. Tracking error is
+    # about the same size on every point, and a point that barely moves during calibration
+    # otherwise gets a large weight that turns its drift into degrees (docs/drift.md). Holds
+    # the simulator's long sessions; worse on the short real clips, so off by default.
+    common_scale: bool = False
+
+    @classmethod
+    def long_session(
+        cls, max_corners: int = TrackerConfig.max_corners, **overrides: Any
+    ) -> EstimatorConfig:
+        """Settings for sessions of many minutes (docs/drift.md): the long-session tracker
+        (`TrackerConfig.long_session`), features on one common scale, and lambda
+        `LONG_SESSION_LAMBDA`. On the simulator they hold the full-size stream and the
+        10-minute session within issue 2's and issue 4's targets; on the short real clips they
+        cost accuracy against the defaults. `overrides` replace any field."""
+        settings: dict[str, Any] = {
+            "tracker": TrackerConfig.long_session(max_corners=max_corners),
+            "common_scale": True,
+            "lam": LONG_SESSION_LAMBDA,
+        }
+        return cls(**(settings | overrides))
 
     def describe_features(self) -> str:
-        """One line for reports, e.g. "relative points, cleaned (8x8 field)" (and whether the
-        tracker has `TrackerConfig.long_session` settings)."""
+        """One line for reports, e.g. "relative points, cleaned (8x8 field)" (then the common
+        scale, and whether the tracker has `TrackerConfig.long_session` settings)."""
         frame = "relative" if self.relative_features else "absolute"
         settings = self.field or FieldConfig()
         grid = f"{settings.grid_x}x{settings.grid_y}"
@@ -117,6 +142,7 @@ class EstimatorConfig:
             text = f"field features ({frame}, {grid} nodes)"
         else:
             text = f"{frame} points" + (f", cleaned ({grid} field)" if self.field else "")
+        text += ", common scale" if self.common_scale else ""
         long_session = TrackerConfig.long_session(max_corners=self.tracker.max_corners)
         return text + ("; long-session tracker" if self.tracker == long_session else "")
 
@@ -207,7 +233,13 @@ class Calibrator:
         # keep_downdate: lost points are later removed from the model exactly (Estimator).
         # Field features need none: a lost point just stops weighing in the field's fit.
         field_features = config.features == "field"
-        model = fit_ridge(features, angles, config.lam, keep_downdate=not field_features)
+        model = fit_ridge(
+            features,
+            angles,
+            config.lam,
+            keep_downdate=not field_features,
+            common_scale=config.common_scale,
+        )
         self.tracker.learning = False
         # The kept points' mean positions over the calibration: the reference of relative and
         # field features, and (averaged over the points) the centre slip compensation holds to.

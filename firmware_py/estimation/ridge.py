@@ -371,11 +371,14 @@ def fit_ridge(
     gap_frames: int = 0,
     keep_downdate: bool = False,
     select_frames: int | None = None,
+    common_scale: bool = False,
 ) -> RidgeModel:
     """Fit the angle (degrees, frames) on the features (frames x features), as the paper does.
 
     Features and angle are z-scored with their own statistics (population std); constant
-    columns get weight 0. ``lam`` is the ridge penalty on the z-scored problem (the paper's 10),
+    columns get weight 0. ``common_scale`` divides every varying feature by one scale instead,
+    the root mean square of their standard deviations, so that ``lam`` penalises the raw
+    weights alike (``lam * s^2 * |w_raw|^2``); cross-validation and the downdate keep it. ``lam`` is the ridge penalty on the z-scored problem (the paper's 10),
     or ``"auto"`` to choose it from ``lam_grid`` (default ``default_lambda_grid()``) by
     ``criterion``: ``"loo"`` (exact leave-one-frame-out, optimistic on time series, see the
     module docstring), ``"gcv"``, or ``"block"`` (exact leave-``block_frames``-out with
@@ -427,6 +430,8 @@ def fit_ridge(
     if constant.all():
         raise RidgeInputError("no feature varies over the calibration: are the points tracked?")
     feature_std[constant] = 1.0
+    if common_scale:
+        feature_std[~constant] = np.sqrt(np.mean(feature_std[~constant] ** 2))
     Z /= feature_std
     Zv = Z if not constant.any() else np.ascontiguousarray(Z[:, ~constant])
 

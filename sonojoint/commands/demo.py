@@ -7,7 +7,6 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from firmware_py.estimation.estimator import EstimatorConfig
 from firmware_py.estimation.model_file import SavedModel, save_model
 from firmware_py.estimation.protocols import stream, within_trial
 from hal.errors import InputError
@@ -16,7 +15,12 @@ from ..progress import ProgressBar
 from ..report import result_table
 from ..simulation import simulated_session
 from . import run as run_command
-from .evaluate import add_feature_arguments, add_tracker_arguments, feature_options, tracker_config
+from .evaluate import (
+    add_feature_arguments,
+    add_session_arguments,
+    estimator_config,
+    feature_options,
+)
 
 # The quick default fits in about 2 minutes on 2 cores; --full is the paper as published
 # (5 trials of 18 cycles at 512x512, about 23,000 frames, tracked twice).
@@ -44,7 +48,7 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--trials", type=int, default=5)
     p.add_argument("--seed", type=int, default=0)
     add_feature_arguments(p)
-    add_tracker_arguments(p)
+    add_session_arguments(p)
     p.add_argument("--no-loop", action="store_true", help="skip the firmware loop over CAN")
     p.add_argument("--cycles", type=int, help="override: target cycles per trial")
     p.add_argument("--size", type=int, help="override: frame side in px")
@@ -62,10 +66,7 @@ def run(args: argparse.Namespace) -> int:
     if shape["cycles"] < 4 or shape["size"] < 64 or shape["points"] < 50:
         raise InputError("need --cycles >= 4 (3 are trimmed), --size >= 64, --points >= 50")
     session = simulated_session(args.trials, args.seed, shape["cycles"], shape["size"])
-    config = EstimatorConfig(
-        tracker=tracker_config(args, shape["points"]),
-        **feature_options(args),
-    )
+    config = estimator_config(args, shape["points"], **feature_options(args))
     scope = "the paper's protocol as published" if shape == FULL else "shortened; --full for all"
     print(
         f"simulated participant (seed {args.seed}): {args.trials} trials x {shape['cycles']} "

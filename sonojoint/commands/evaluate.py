@@ -7,7 +7,7 @@ import dataclasses
 from pathlib import Path
 from typing import Any, Literal, cast
 
-from firmware_py.estimation.estimator import EstimatorConfig
+from firmware_py.estimation.estimator import LONG_SESSION_LAMBDA, EstimatorConfig
 from firmware_py.estimation.field import FieldConfig
 from firmware_py.estimation.filters import FilterConfig, FilterKind, delay_s
 from firmware_py.estimation.model_file import SavedModel, save_model
@@ -57,23 +57,25 @@ def add_feature_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def add_tracker_arguments(p: argparse.ArgumentParser) -> None:
-    """`--long-session`, shared by evaluate and demo (see `tracker_config`)."""
+def add_session_arguments(p: argparse.ArgumentParser) -> None:
+    """`--long-session`, shared by evaluate, demo and train (see `estimator_config`)."""
     p.add_argument(
         "--long-session",
         action="store_true",
-        help="tracker settings for sessions of many minutes: keyframes matched without the "
-        "common translation, no registration from a keyframe farther than 1.5 px, keyframes "
-        "re-taken after 30 s (better on the simulator's long and full-size streams, worse on "
-        "the short real clips; docs/drift.md)",
+        help="settings for sessions of many minutes: keyframes matched without the common "
+        "translation, registered only from within 1.5 px, re-taken after 30 s and expired "
+        f"at 60 s; features on one common scale; lambda {LONG_SESSION_LAMBDA:g} unless --lam "
+        "is given (better on the simulator's long and full-size streams, worse on the short "
+        "real clips; docs/drift.md)",
     )
 
 
-def tracker_config(args: argparse.Namespace, max_corners: int) -> TrackerConfig:
-    """The TrackerConfig that `add_tracker_arguments` chose, with at most `max_corners` points."""
+def estimator_config(args: argparse.Namespace, max_corners: int, **fields: Any) -> EstimatorConfig:
+    """`EstimatorConfig.long_session` with `--long-session`, else the defaults, with at most
+    `max_corners` points; `fields` (e.g. an explicit lambda) replace any setting."""
     if args.long_session:
-        return TrackerConfig.long_session(max_corners=max_corners)
-    return TrackerConfig(max_corners=max_corners)
+        return EstimatorConfig.long_session(max_corners, **fields)
+    return EstimatorConfig(tracker=TrackerConfig(max_corners=max_corners), **fields)
 
 
 def feature_options(args: argparse.Namespace) -> dict[str, Any]:
@@ -115,9 +117,9 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument(
         "--lam",
         type=parse_lambda,
-        default=EstimatorConfig.lam,
-        help=f"ridge lambda on z-scored features, or 'auto' (default {EstimatorConfig.lam:g}; "
-        "the paper used 10, see docs/drift.md)",
+        default=None,
+        help=f"ridge lambda on z-scored features, or 'auto' (default {EstimatorConfig.lam:g} "
+        f"as in the paper; {LONG_SESSION_LAMBDA:g} with --long-session)",
     )
     p.add_argument(
         "--filter",
@@ -129,7 +131,7 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--period-s", type=float, help="movement period, for cycle trimming")
     p.add_argument("--max-points", type=int, default=TrackerConfig.max_corners)
     add_feature_arguments(p)
-    add_tracker_arguments(p)
+    add_session_arguments(p)
     p.add_argument("--json", type=Path, metavar="FILE", help="write the results as JSON")
     p.add_argument("--report", type=Path, metavar="DIR", help="write PNG figures")
     p.add_argument("--save-model", type=Path, metavar="FILE", help="save the calibrated model")
@@ -148,10 +150,12 @@ def run(args: argparse.Namespace) -> int:
     if args.calibrate is not None and kind == "zerophase":
         raise InputError("the stream protocol is causal: use --filter none or causal")
     filter_config = FilterConfig(kind=cast(FilterKind, kind), cutoff_hz=args.cutoff_hz)
-    config = EstimatorConfig(
-        tracker=tracker_config(args, args.max_points),
+    explicit = {} if args.lam is None else {"lam": args.lam}
+    config = estimator_config(
+        args,
+        args.max_points,
         filter=filter_config if args.calibrate is not None else FilterConfig(),
-        lam=args.lam,
+        **explicit,
         **feature_options(args),
     )
     total = sum(c.n_frames for c in clips)

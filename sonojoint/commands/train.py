@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -21,14 +20,14 @@ from firmware_py.calibration.training import (
     TrainingThresholds,
     train,
 )
-from firmware_py.estimation.estimator import EstimatorConfig
+from firmware_py.estimation.estimator import LONG_SESSION_LAMBDA
 from firmware_py.estimation.model_file import save_model
 from firmware_py.estimation.tracking import TrackerConfig
 from hal.errors import InputError
 
 from ..progress import ProgressBar
 from ..report import plain_json, result_table
-from .evaluate import parse_lambda
+from .evaluate import add_session_arguments, estimator_config, parse_lambda
 
 DEFAULTS = TrainingThresholds()
 HELP = """\
@@ -66,8 +65,12 @@ def add_parser(subparsers: Any) -> None:
         "--calibrate", type=int, metavar="N", help="trials that calibrate (default all but last)"
     )
     p.add_argument(
-        "--lam", type=parse_lambda, default="auto", help="ridge lambda, or 'auto' (default)"
+        "--lam",
+        type=parse_lambda,
+        default=None,
+        help=f"ridge lambda, or 'auto' (default; {LONG_SESSION_LAMBDA:g} with --long-session)",
     )
+    add_session_arguments(p)
     p.add_argument(
         "--max-points",
         type=int,
@@ -129,9 +132,9 @@ def run(args: argparse.Namespace) -> int:
     trials, skipped = usable_trials(sessions)
     metadata = model_metadata(sessions, trials)
     thresholds = TrainingThresholds(args.min_points, args.max_rmse, args.min_r2)
-    config = EstimatorConfig(
-        tracker=dataclasses.replace(TrackerConfig(), max_corners=args.max_points)
-    )
+    config = estimator_config(args, args.max_points)
+    # Training's own default is "auto"; the long-session settings bring their lambda.
+    lam = args.lam if args.lam is not None else config.lam if args.long_session else "auto"
     print(
         f"participant {metadata['participant_id']}: {len(trials)} complete trials from "
         f"{len(sessions)} session(s)" + (f"; skipped {', '.join(skipped)}" if skipped else "")
@@ -141,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
         report = train(
             trials,
             n_calibrate=args.calibrate,
-            lam=args.lam,
+            lam=lam,
             thresholds=thresholds,
             config=config,
             progress=progress,
