@@ -194,7 +194,7 @@ def test_an_older_file_reads_with_the_defaults_of_the_tracker_settings_it_lacked
 ) -> None:
     """Version 1 had no keyframe refresh, version 3 no shift-free keyframe distance and no
     registration distance limit, version 4 no keyframe expiry: such files load with those
-    settings' defaults (all off)."""
+    settings off, as they were tracked (expiry is on by default since version 5)."""
     path = _saved(calibrated, tmp_path)
 
     def without(header: dict[str, Any]) -> None:
@@ -203,5 +203,9 @@ def test_an_older_file_reads_with_the_defaults_of_the_tracker_settings_it_lacked
 
     _as_older_version(path, version, without)
     loaded = load_model(path)
+    tracked_without = {"expire_age_s": 0.0}  # on by default now, absent from older files
     for name in missing:
-        assert getattr(loaded.tracker, name) == getattr(TrackerConfig(), name)
+        assert getattr(loaded.tracker, name) == tracked_without.get(
+            name, getattr(TrackerConfig(), name)
+        )
+    assert TrackerConfig().expire_age_s > 0

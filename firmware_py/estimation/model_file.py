@@ -54,6 +54,11 @@ FORMAT = "sonojoint-model"
 VERSION = 5
 
 
+# Tracker settings whose default is on but that files of older versions were tracked without:
+# such a file reads with them off, so that a model runs as it was calibrated.
+_TRACKED_WITHOUT: dict[str, Any] = {"expire_age_s": 0.0}
+
+
 class ModelFileError(SonojointError):
     """A model file that cannot be used: missing, corrupted, or from a newer version."""
 
@@ -236,7 +241,7 @@ def load_model(path: Path | str) -> SavedModel:
             {k.removeprefix("ridge."): v for k, v in arrays.items() if k.startswith("ridge.")}
         )
         return SavedModel(
-            TrackerConfig(**header["tracker"]),
+            TrackerConfig(**(_TRACKED_WITHOUT | header["tracker"])),
             FilterConfig(**header["filter"]),
             float(header["fs_hz"]),
             keyframes,

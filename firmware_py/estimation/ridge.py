@@ -378,7 +378,8 @@ def fit_ridge(
     Features and angle are z-scored with their own statistics (population std); constant
     columns get weight 0. ``common_scale`` divides every varying feature by one scale instead,
     the root mean square of their standard deviations, so that ``lam`` penalises the raw
-    weights alike (``lam * s^2 * |w_raw|^2``); cross-validation and the downdate keep it. ``lam`` is the ridge penalty on the z-scored problem (the paper's 10),
+    weights alike (``lam * s^2 * |w_raw|^2``); cross-validation and the downdate keep it.
+    ``lam`` is the ridge penalty on the z-scored problem (the paper's 10),
     or ``"auto"`` to choose it from ``lam_grid`` (default ``default_lambda_grid()``) by
     ``criterion``: ``"loo"`` (exact leave-one-frame-out, optimistic on time series, see the
     module docstring), ``"gcv"``, or ``"block"`` (exact leave-``block_frames``-out with

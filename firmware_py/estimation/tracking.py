@@ -81,8 +81,8 @@ class TrackerConfig:
     # renews, LK from a keyframe a minute old lands no nearer the tissue than where it started,
     # and the false matches it finds within max_disagreement_px ratchet the points away
     # (docs/drift.md). The next frame that would use it re-takes it instead, from the current
-    # frame at the frame-to-frame positions (0 = never: the real clips' keyframes stay good).
-    expire_age_s: float = 0.0
+    # frame at the frame-to-frame positions (0 = never). No real clip's keyframe gets that old.
+    expire_age_s: float = 60.0
     gap_s: float = 0.1  # a pause longer than this between frames triggers re-acquisition
     fb_check: bool = False  # full forward-backward check each frame (slow; for comparison)
     fb_max_px: float = 1.0
@@ -92,9 +92,9 @@ class TrackerConfig:
         """Settings for sessions of many minutes, where the speckle renews (docs/drift.md).
 
         Keyframes are matched without the common translation, registration only runs from a
-        keyframe within 1.5 px, a keyframe whose registration agrees is re-taken after 30 s so
-        that it follows the speckle, and one still not re-taken at 60 s expires (it is re-taken
-        at the frame-to-frame positions, never registered from). Better on the simulator's
+        keyframe within 1.5 px, and a keyframe whose registration agrees is re-taken after 30 s
+        so that it follows the speckle (one still not re-taken expires at 60 s, as in the
+        default tracker). Better on the simulator's
         long and full-size streams; worse on the short real clips, whose test postures lie far
         from every keyframe, so that the distance limit stops registration there. `overrides`
         replace any field.
@@ -103,7 +103,6 @@ class TrackerConfig:
             "shift_free_keyframes": True,
             "max_register_distance_px": 1.5,
             "refresh_age_s": 30.0,
-            "expire_age_s": 60.0,
         }
         return cls(**(settings | overrides))
 
