@@ -63,6 +63,26 @@ def _saved(calibrated: tuple[Estimator, list[np.ndarray]], tmp_path: Path) -> Pa
     return path
 
 
+def test_the_saved_keyframes_are_the_calibrations_not_those_retaken_later(
+    calibrated: tuple[Estimator, list[np.ndarray]],
+) -> None:
+    """The tracker re-takes keyframes in place as it runs (expiry, refresh); a model saved
+    after the test clips must still hold what calibration took."""
+    estimator, frames = calibrated
+    assert estimator.calibration_keyframes is not None
+    before = [image.copy() for image in estimator.calibration_keyframes.images]
+    store = estimator.tracker.keyframes
+    original = store.images[0].copy(), store.points[0].copy(), store.taken_s[0]
+    try:
+        store.replace(0, frames[-1], store.points[0] + 5.0, 99.0)  # as an expiry would
+        saved = SavedModel.from_estimator(estimator, {})
+        np.testing.assert_array_equal(saved.keyframes.images[0], before[0])
+        assert not np.array_equal(saved.keyframes.images[0], frames[-1])
+        np.testing.assert_array_equal(saved.keyframes.points[0], original[1])
+    finally:
+        store.replace(0, *original)
+
+
 def _rewrite(path: Path, edit: dict[str, np.ndarray]) -> None:
     with np.load(path, allow_pickle=False) as archive:
         arrays = {name: archive[name] for name in archive.files}

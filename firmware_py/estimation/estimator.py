@@ -22,7 +22,7 @@ from .field import DisplacementField, FieldConfig
 from .filters import CausalFilter, FilterConfig
 from .recording import Recording
 from .ridge import RidgeModel, fit_ridge
-from .tracking import BoolArray, PointTracker, TrackerConfig
+from .tracking import BoolArray, Keyframes, PointTracker, TrackerConfig
 
 FloatArray = npt.NDArray[np.float64]
 FeatureKind = Literal["points", "field"]
@@ -181,9 +181,11 @@ class Calibrator:
     points: list[npt.NDArray[np.float32]] = dataclasses.field(default_factory=list)
     angles: list[float] = dataclasses.field(default_factory=list)
     _always_healthy: BoolArray | None = None
+    _calibration_keyframes: Keyframes | None = None  # the store as the first fit found it
 
     def add(self, frame: GreyImage, t_s: float, angle_deg: float) -> int:
         """Track one calibration frame; returns the healthy-point count."""
+        self._calibration_keyframes = None
         if self.tracker is None:
             self.tracker = PointTracker(frame, self.config.tracker, t_s)
             self._always_healthy = self.tracker.healthy.copy()
@@ -248,7 +250,7 @@ class Calibrator:
         slip = None
         if config.slip_time_constant_s > 0:
             slip = SlipCompensator(mean_kept.mean(axis=0), config.slip_time_constant_s * fs_hz)
-        return Estimator(
+        estimator = Estimator(
             self.tracker,
             model,
             kept,
@@ -260,6 +262,10 @@ class Calibrator:
             field,
             config.features,
         )
+        if self._calibration_keyframes is None:  # one copy for every model of this calibration
+            self._calibration_keyframes = self.tracker.keyframes.copy()
+        estimator.calibration_keyframes = self._calibration_keyframes
+        return estimator
 
 
 @dataclass(frozen=True)
@@ -308,6 +314,9 @@ class Estimator:
         # changes. A lost point's frozen coordinate would otherwise bias every estimate.
         self._active = model
         self._active_lost = np.zeros(int(kept.sum()), dtype=bool)
+        # The keyframes as calibration left them (Calibrator.fit sets it): the tracker re-takes
+        # keyframes as it runs (expiry, refresh), but a saved model must hold the calibration's.
+        self.calibration_keyframes: Keyframes | None = None
 
     def _model_without(self, lost: BoolArray) -> RidgeModel:
         if not lost.any():

@@ -81,12 +81,15 @@ class SavedModel:
 
     @classmethod
     def from_estimator(cls, estimator: Estimator, metadata: dict[str, Any]) -> SavedModel:
+        """The model of `estimator`, with the keyframes its calibration took (not those its
+        tracker has re-taken since, estimating later frames)."""
         tracker = estimator.tracker
+        keyframes = estimator.calibration_keyframes
         return cls(
             tracker.config,
             estimator.filter_config,
             estimator.fs_hz,
-            tracker.keyframes,
+            tracker.keyframes if keyframes is None else keyframes,
             estimator.kept,
             estimator.model,
             metadata,

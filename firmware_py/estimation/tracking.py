@@ -163,6 +163,13 @@ class Keyframes:
         self.thumbs.append(_thumbnail(image))
         self.taken_s.append(t_s)
 
+    def copy(self) -> Keyframes:
+        """An independent copy, images included (`replace` changes them in place)."""
+        copied = Keyframes()
+        for image, points, t_s in zip(self.images, self.points, self.taken_s, strict=True):
+            copied.add(image, points, t_s)
+        return copied
+
     def replace(self, index: int, image: GreyImage, points: Points, t_s: float) -> None:
         """Re-take keyframe `index` from `image` in place (no allocation but the thumbnail)."""
         np.copyto(self.images[index], image)
