@@ -8,7 +8,9 @@ movement reuses them instead of piling them up; a full store doubles the spacing
 itself, so that the whole calibration stays covered), and each frame a rotating share of the
 points is re-registered by LK from the nearest keyframe, starting from the frame-to-frame estimate.
 That pins the coordinates to what they were at the same posture during calibration, which is
-what the regression learned. A jump in time (or an explicit request) re-acquires every point
+what the regression learned. Where speckle renews (minutes), a keyframe stops pinning anything,
+so after calibration one older than `expire_age_s` is re-taken from the current frame instead
+of registered from. A jump in time (or an explicit request) re-acquires every point
 from the keyframe that looks most like the new frame.
 
 All point arrays have a fixed size, set by the reference detection; a health mask says which
@@ -94,10 +96,9 @@ class TrackerConfig:
         Keyframes are matched without the common translation, registration only runs from a
         keyframe within 1.5 px, and a keyframe whose registration agrees is re-taken after 30 s
         so that it follows the speckle (one still not re-taken expires at 60 s, as in the
-        default tracker). Better on the simulator's
-        long and full-size streams; worse on the short real clips, whose test postures lie far
-        from every keyframe, so that the distance limit stops registration there. `overrides`
-        replace any field.
+        default tracker). Better on the simulator's long and full-size streams; worse on the
+        short real clips, whose test postures lie far from every keyframe, so that the distance
+        limit stops registration there. `overrides` replace any field.
         """
         settings: dict[str, Any] = {
             "shift_free_keyframes": True,
