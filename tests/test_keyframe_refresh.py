@@ -40,19 +40,30 @@ def test_a_stale_keyframe_is_retaken_at_the_registered_positions() -> None:
     assert abs(shift) < 0.05  # the stored points are where the tracker has them in that image
 
 
-def test_no_refresh_while_learning_young_or_switched_off() -> None:
+EXPIRING = dataclasses.replace(CONFIG, refresh_age_s=0.0, expire_age_s=0.5, register_share=1)
+
+
+@pytest.mark.parametrize(
+    ("config", "age_setting", "counter"),
+    [(CONFIG, "refresh_age_s", "refreshes"), (EXPIRING, "expire_age_s", "expiries")],
+)
+def test_no_retake_while_learning_young_or_switched_off(
+    config: TrackerConfig, age_setting: str, counter: str
+) -> None:
+    """Neither refresh nor expiry re-takes a keyframe during calibration (keyframes are what
+    the regression learns), while it is young, or when its age limit is 0."""
     reference = texture(256)
     moved = warp(reference, dx=0.3)[0]
-    for config, learning, t0_s in (
-        (CONFIG, True, 1.0),  # calibration: keyframes are what the regression learns
-        (CONFIG, False, 0.1),  # young keyframe
-        (dataclasses.replace(CONFIG, refresh_age_s=0.0), False, 1.0),  # off
+    for case, learning, t0_s in (
+        (config, True, 1.0),
+        (config, False, 0.1),
+        (dataclasses.replace(config, **{age_setting: 0.0}), False, 1.0),
     ):
-        tracker = PointTracker(reference, config, t_s=0.0)
+        tracker = PointTracker(reference, case, t_s=0.0)
         tracker.learning = learning
-        tracker.config = dataclasses.replace(config, register_while_learning=True)
+        tracker.config = dataclasses.replace(case, register_while_learning=True)
         _run(tracker, [moved] * 3, t0_s)
-        assert tracker.refreshes == 0
+        assert getattr(tracker, counter) == 0
         assert not np.array_equal(tracker.keyframes.images[0], moved)
 
 
@@ -110,9 +121,6 @@ def test_refresh_keeps_points_nearer_their_tissue_while_speckle_renews() -> None
     assert rejected_with < 0.1 * rejected_without
 
 
-EXPIRING = dataclasses.replace(CONFIG, refresh_age_s=0.0, expire_age_s=0.5, register_share=1)
-
-
 def test_an_expired_keyframe_is_retaken_at_the_frame_to_frame_positions_unregistered() -> None:
     reference = texture(256)
     tracker = PointTracker(reference, EXPIRING, t_s=0.0)
@@ -125,19 +133,3 @@ def test_an_expired_keyframe_is_retaken_at_the_frame_to_frame_positions_unregist
     assert tracker.keyframes.taken_s[0] == pytest.approx(1.0)
     step = tracker.update(moved, t_s=1.0 + 1 / 63)  # young again: registered from
     assert (tracker.expiries, step.registered) == (1, tracker.n_healthy)
-
-
-def test_no_expiry_while_learning_young_or_switched_off() -> None:
-    reference = texture(256)
-    moved = warp(reference, dx=0.3)[0]
-    for config, learning, t_s in (
-        (EXPIRING, True, 1.0),  # calibration: keyframes are what the regression learns
-        (EXPIRING, False, 0.1),  # young keyframe
-        (dataclasses.replace(EXPIRING, expire_age_s=0.0), False, 1.0),  # off
-    ):
-        tracker = PointTracker(reference, config, t_s=0.0)
-        tracker.learning = learning
-        tracker.config = dataclasses.replace(config, register_while_learning=True)
-        tracker.update(moved, t_s=t_s)
-        assert tracker.expiries == 0
-        assert not np.array_equal(tracker.keyframes.images[0], moved)

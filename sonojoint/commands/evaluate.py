@@ -70,12 +70,21 @@ def add_session_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def estimator_config(args: argparse.Namespace, max_corners: int, **fields: Any) -> EstimatorConfig:
+def estimator_config(
+    args: argparse.Namespace,
+    max_corners: int,
+    default_lam: float | Literal["auto"] = EstimatorConfig.lam,
+    **fields: Any,
+) -> EstimatorConfig:
     """`EstimatorConfig.long_session` with `--long-session`, else the defaults, with at most
-    `max_corners` points; `fields` (e.g. an explicit lambda) replace any setting."""
+    `max_corners` points and `fields` replacing any setting. Lambda: `--lam` when given (the
+    command may have none), else the long-session lambda, else the command's `default_lam`."""
+    lam = getattr(args, "lam", None)
     if args.long_session:
-        return EstimatorConfig.long_session(max_corners, **fields)
-    return EstimatorConfig(tracker=TrackerConfig(max_corners=max_corners), **fields)
+        explicit = {} if lam is None else {"lam": lam}
+        return EstimatorConfig.long_session(max_corners, **explicit, **fields)
+    tracker = TrackerConfig(max_corners=max_corners)
+    return EstimatorConfig(tracker=tracker, lam=default_lam if lam is None else lam, **fields)
 
 
 def feature_options(args: argparse.Namespace) -> dict[str, Any]:
@@ -150,12 +159,10 @@ def run(args: argparse.Namespace) -> int:
     if args.calibrate is not None and kind == "zerophase":
         raise InputError("the stream protocol is causal: use --filter none or causal")
     filter_config = FilterConfig(kind=cast(FilterKind, kind), cutoff_hz=args.cutoff_hz)
-    explicit = {} if args.lam is None else {"lam": args.lam}
     config = estimator_config(
         args,
         args.max_points,
         filter=filter_config if args.calibrate is not None else FilterConfig(),
-        **explicit,
         **feature_options(args),
     )
     total = sum(c.n_frames for c in clips)

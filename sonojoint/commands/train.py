@@ -132,9 +132,7 @@ def run(args: argparse.Namespace) -> int:
     trials, skipped = usable_trials(sessions)
     metadata = model_metadata(sessions, trials)
     thresholds = TrainingThresholds(args.min_points, args.max_rmse, args.min_r2)
-    config = estimator_config(args, args.max_points)
-    # Training's own default is "auto"; the long-session settings bring their lambda.
-    lam = args.lam if args.lam is not None else config.lam if args.long_session else "auto"
+    config = estimator_config(args, args.max_points, default_lam="auto")
     print(
         f"participant {metadata['participant_id']}: {len(trials)} complete trials from "
         f"{len(sessions)} session(s)" + (f"; skipped {', '.join(skipped)}" if skipped else "")
@@ -144,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
         report = train(
             trials,
             n_calibrate=args.calibrate,
-            lam=lam,
+            lam=config.lam,
             thresholds=thresholds,
             config=config,
             progress=progress,
