@@ -118,6 +118,42 @@ def test_cleaning_keeps_agreeing_points_and_pulls_drifted_ones_back() -> None:
     assert float(off.max()) < 1.5  # drifted points end within the limit of where they belong
 
 
+def _direct_fit(
+    field: DisplacementField, points: FloatArray, healthy: npt.NDArray[np.bool_]
+) -> FloatArray:
+    """The robust fit written out plainly: every normal matrix assembled from all points."""
+    a = field.at_points(np.eye(field.n_nodes))  # (points, nodes) interpolation rows
+    penalty = field._penalty
+    d = points - field.reference
+    d = d - d[healthy].mean(axis=0)
+    weight = healthy.astype(float)
+    nodes = np.linalg.solve(a.T @ (weight[:, None] * a) + penalty, a.T @ (weight[:, None] * d))
+    for _ in range(field.config.robust_iterations):
+        distance = np.linalg.norm(d - a @ nodes, axis=1)
+        limit = field.config.huber_k * (1.4826 * np.median(distance[healthy]) + 1e-6)
+        weight = healthy * np.minimum(1.0, limit / np.maximum(distance, 1e-12))
+        lhs = a.T @ (weight[:, None] * a) + penalty
+        nodes = np.linalg.solve(lhs, a.T @ (weight[:, None] * d))
+    return nodes
+
+
+@pytest.mark.parametrize("n", [301, 600])  # odd and even counts of healthy points
+def test_the_reweighted_fit_equals_the_plain_computation(n: int) -> None:
+    # The fit keeps the healthy points' normal matrix and subtracts the down-weighted points'
+    # share at each reweighting; the result must be that of assembling it again.
+    ref = _reference(n + 40)
+    rng = np.random.default_rng(3)
+    points = ref + _smooth_motion(ref) + rng.normal(0.0, 0.3, ref.shape)
+    points[::9] += rng.normal(0.0, 6.0, (len(ref[::9]), 2))  # some far from the field
+    healthy = np.ones(len(ref), dtype=bool)
+    healthy[:40] = False
+    field = DisplacementField(ref, FieldConfig(robust_iterations=3))
+    for _ in range(2):  # the second frame reuses the kept matrix
+        np.testing.assert_allclose(
+            field.fit(points, healthy).nodes, _direct_fit(field, points, healthy), atol=1e-9
+        )
+
+
 def test_every_point_lost_still_gives_finite_features() -> None:
     ref = _reference(100)
     field = DisplacementField(ref, FieldConfig())

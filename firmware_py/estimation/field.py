@@ -16,9 +16,9 @@ positions are fitted by a bilinear field on a grid of nodes over the points' bou
 
 The features are the nodes' x and y displacements (2 per node), optionally with the healthy
 points' common translation removed first (`relative`, as for point features). Each point
-touches four nodes, so interpolation is a sparse matrix and the normal equations are assembled
-with `np.bincount` from 16 products per point; the first pass's matrix is kept while the set of
-healthy points stays the same. A frame (three passes) costs about 0.37 ms at 900 points.
+touches four nodes; the normal equations are assembled with `np.bincount` from 16 products per
+point. The first pass's matrix is kept while the set of healthy points stays the same, and a
+reweighting only subtracts the share of the points it down-weights.
 """
 
 from __future__ import annotations
@@ -27,7 +27,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-import scipy.sparse
 from scipy.linalg import lapack
 
 FloatArray = npt.NDArray[np.float64]
@@ -91,16 +90,15 @@ class DisplacementField:
             [(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1
         )
         n_points = len(self.reference)
-        # The sparse (points x nodes) interpolation matrix, and its transpose.
-        rows = np.repeat(np.arange(n_points), 4)
-        self._interpolate = scipy.sparse.csr_matrix(
-            (weights.ravel(), (rows, nodes.ravel())), shape=(n_points, self.n_nodes)
-        )
-        self._spread = self._interpolate.T.tocsr()
+        # The (points x nodes) interpolation matrix and its transpose, dense: four non-zeros a
+        # row, but at 1000 x 64 BLAS multiplies it in half the time of a sparse product's call.
+        self._interpolate: FloatArray = np.zeros((n_points, self.n_nodes))
+        np.put_along_axis(self._interpolate, nodes, weights, axis=1)
+        self._spread: FloatArray = np.ascontiguousarray(self._interpolate.T)
         # The 16 node pairs per point (flattened index into the normal matrix) and products.
         self._pairs: IntArray = (
             nodes[:, :, np.newaxis] * self.n_nodes + nodes[:, np.newaxis, :]
-        ).ravel()
+        ).reshape(n_points, 16)
         self._pair_weights: FloatArray = (
             weights[:, :, np.newaxis] * weights[:, np.newaxis, :]
         ).reshape(n_points, 16)
@@ -130,33 +128,37 @@ class DisplacementField:
 
     def at_points(self, nodes: FloatArray) -> FloatArray:
         """(points, 2): the field given by (nodes, 2) values, at the reference points."""
-        return np.asarray(self._interpolate @ nodes, dtype=np.float64)
+        return self._interpolate @ nodes
 
     def fit(self, points: FloatArray, healthy: BoolArray) -> FieldFit:
         """The robust fit of one frame (see the module docstring)."""
         displacement = np.asarray(points, dtype=np.float64) - self.reference
         weight = healthy.astype(np.float64)
-        if self.relative and healthy.any():
-            displacement = displacement - displacement[healthy].mean(axis=0)
-        nodes = self._solve(displacement, weight, self._healthy_matrix(healthy))
+        n_healthy = int(np.count_nonzero(healthy))
+        if self.relative and n_healthy:
+            displacement = displacement - (weight @ displacement) / n_healthy
+        healthy_lhs = self._healthy_matrix(healthy)
+        nodes = self._solve(displacement, weight, healthy_lhs)
         limit = np.inf
         for iteration in range(self.config.robust_iterations + 1):
             residual = displacement - self.at_points(nodes)
-            distance = np.sqrt((residual**2).sum(axis=1))
-            if iteration == self.config.robust_iterations or not healthy.any():
+            distance = np.sqrt(np.einsum("ij,ij->i", residual, residual))
+            if iteration == self.config.robust_iterations or not n_healthy:
                 break
-            scale = 1.4826 * float(np.median(distance[healthy])) + 1e-6
+            scale = 1.4826 * _median(distance[healthy]) + 1e-6
             limit = self.config.huber_k * scale
-            weight = healthy * np.minimum(1.0, limit / np.maximum(distance, 1e-12))
-            nodes = self._solve(displacement, weight)
+            # Huber weights: 1 within the limit, limit / distance beyond it. Only the points
+            # beyond it (about a tenth) change the normal matrix, so take their share off the
+            # healthy points' matrix instead of assembling it again from every point.
+            far = np.flatnonzero(healthy & (distance > limit))
+            weight = healthy.astype(np.float64)
+            weight[far] = limit / distance[far]
+            lhs = healthy_lhs - self._gram(far, 1.0 - weight[far])
+            nodes = self._solve(displacement, weight, lhs)
         return FieldFit(nodes, residual, distance, limit)
 
-    def _solve(
-        self, displacement: FloatArray, weight: FloatArray, lhs: FloatArray | None = None
-    ) -> FloatArray:
+    def _solve(self, displacement: FloatArray, weight: FloatArray, lhs: FloatArray) -> FloatArray:
         """Weighted penalised least squares: (nodes, 2) displacements."""
-        if lhs is None:
-            lhs = self._normal_matrix(weight)
         rhs = self._spread @ (displacement * weight[:, np.newaxis])
         # LAPACK's Cholesky solve directly: the matrix is positive definite (the penalty sees
         # to it), and at 64 x 64 numpy.linalg.solve's overhead costs more than the solve.
@@ -165,17 +167,29 @@ class DisplacementField:
             raise np.linalg.LinAlgError(f"field normal equations not positive definite ({info})")
         return np.asarray(solved, dtype=np.float64)
 
-    def _normal_matrix(self, weight: FloatArray) -> FloatArray:
+    def _gram(self, points: IntArray, weight: FloatArray) -> FloatArray:
+        """sum over `points` of weight * a a^T, a a point's interpolation row (nodes x nodes)."""
         n = self.n_nodes
-        gram = np.bincount(self._pairs, (self._pair_weights * weight[:, np.newaxis]).ravel(), n * n)
-        return np.asarray(gram.reshape(n, n) + self._penalty, dtype=np.float64)
+        products = self._pair_weights[points] * weight[:, np.newaxis]
+        gram = np.bincount(self._pairs[points].ravel(), products.ravel(), n * n)
+        return np.asarray(gram.reshape(n, n), dtype=np.float64)
 
     def _healthy_matrix(self, healthy: BoolArray) -> FloatArray:
         """The first fit's normal matrix, kept while the set of healthy points stays the same."""
         if self._healthy is None or not np.array_equal(healthy, self._healthy):
             self._healthy = healthy.copy()
-            self._healthy_lhs = self._normal_matrix(healthy.astype(np.float64))
+            every = np.flatnonzero(healthy)
+            self._healthy_lhs = self._penalty + self._gram(every, np.ones(len(every)))
         return self._healthy_lhs
+
+
+def _median(values: FloatArray) -> float:
+    """np.median of a 1-D array, by partition alone (np.median's generality costs more here)."""
+    half = len(values) // 2
+    if len(values) % 2:
+        return float(np.partition(values, half)[half])
+    lower, upper = np.partition(values, (half - 1, half))[half - 1 : half + 1]
+    return 0.5 * float(lower + upper)
 
 
 def _difference_gram(nx: int, ny: int) -> FloatArray:
