@@ -143,12 +143,13 @@ class CalibrationApp(App[int]):
     def train(self, recordings: list[Any], progress: Callable[[int], None] | None = None) -> Any:
         from firmware_py.calibration.training import train
         from firmware_py.estimation.estimator import EstimatorConfig
-        from firmware_py.estimation.tracking import TrackerConfig
 
-        config = EstimatorConfig(tracker=TrackerConfig(max_corners=self.options.max_points))
+        config = EstimatorConfig.for_session(
+            self.options.max_points, self.options.long_session, default_lam="auto"
+        )
         return train(
             recordings,
-            lam="auto",
+            lam=config.lam,
             config=config,
             thresholds=self.options.thresholds,
             progress=progress,

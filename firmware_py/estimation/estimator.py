@@ -132,6 +132,25 @@ class EstimatorConfig:
         }
         return cls(**(settings | overrides))
 
+    @classmethod
+    def for_session(
+        cls,
+        max_corners: int,
+        long_session: bool = False,
+        lam: float | Literal["auto"] | None = None,
+        default_lam: float | Literal["auto"] = 10.0,
+        **fields: Any,
+    ) -> EstimatorConfig:
+        """The defaults, or `long_session`'s settings, with at most `max_corners` points and
+        `fields` replacing any setting (what `--long-session` selects in the commands and
+        the wizard). Lambda: `lam` when given, else the long-session lambda, else
+        `default_lam` (the paper's 10, or "auto" where a command cross-validates)."""
+        if long_session:
+            explicit = {} if lam is None else {"lam": lam}
+            return cls.long_session(max_corners, **explicit, **fields)
+        tracker = TrackerConfig(max_corners=max_corners)
+        return cls(tracker=tracker, lam=default_lam if lam is None else lam, **fields)
+
     def describe_features(self) -> str:
         """One line for reports, e.g. "relative points, cleaned (8x8 field)" (then the common
         scale, and whether the tracker has `TrackerConfig.long_session` settings)."""

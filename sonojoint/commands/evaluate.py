@@ -64,9 +64,9 @@ def add_session_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="settings for sessions of many minutes: keyframes matched without the common "
         "translation, registered only from within 1.5 px, re-taken after 30 s and expired "
-        f"at 60 s; features on one common scale; lambda {LONG_SESSION_LAMBDA:g} unless --lam "
-        "is given (better on the simulator's long and full-size streams, worse on the short "
-        "real clips; docs/drift.md)",
+        f"at 60 s; features on one common scale; lambda {LONG_SESSION_LAMBDA:g} unless the "
+        "command's --lam is given (better on the simulator's long and full-size streams, "
+        "worse on the short real clips; docs/drift.md)",
     )
 
 
@@ -76,15 +76,11 @@ def estimator_config(
     default_lam: float | Literal["auto"] = EstimatorConfig.lam,
     **fields: Any,
 ) -> EstimatorConfig:
-    """`EstimatorConfig.long_session` with `--long-session`, else the defaults, with at most
-    `max_corners` points and `fields` replacing any setting. Lambda: `--lam` when given (the
-    command may have none), else the long-session lambda, else the command's `default_lam`."""
+    """`EstimatorConfig.for_session` from `--long-session` and `--lam` (the command may have
+    none): at most `max_corners` points, `fields` replacing any setting, and `default_lam`
+    when neither option sets lambda."""
     lam = getattr(args, "lam", None)
-    if args.long_session:
-        explicit = {} if lam is None else {"lam": lam}
-        return EstimatorConfig.long_session(max_corners, **explicit, **fields)
-    tracker = TrackerConfig(max_corners=max_corners)
-    return EstimatorConfig(tracker=tracker, lam=default_lam if lam is None else lam, **fields)
+    return EstimatorConfig.for_session(max_corners, args.long_session, lam, default_lam, **fields)
 
 
 def feature_options(args: argparse.Namespace) -> dict[str, Any]:

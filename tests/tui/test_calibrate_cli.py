@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from sonojoint import cli
+from sonojoint.commands.calibrate import options_from
 
 
 @pytest.mark.parametrize(
@@ -37,3 +38,9 @@ def test_help_explains_the_steps_and_options(capsys: pytest.CaptureFixture[str])
     for text in ("devices, probe placement, goniometer zero", "--speed X", "--participant ID",
                  "--store DIR", "--trials N", "--cycles C"):  # fmt: skip
         assert text in " ".join(out.split())
+
+
+def test_long_session_reaches_the_wizard_options() -> None:
+    parser = cli.build_parser()
+    assert options_from(parser.parse_args(["calibrate", "--sim", "--long-session"])).long_session
+    assert not options_from(parser.parse_args(["calibrate", "--sim"])).long_session
