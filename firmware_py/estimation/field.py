@@ -102,11 +102,12 @@ class DisplacementField:
         self._pair_weights: FloatArray = (
             weights[:, :, np.newaxis] * weights[:, np.newaxis, :]
         ).reshape(n_points, 16)
-        self._healthy: BoolArray | None = None
-        self._healthy_lhs = np.zeros((self.n_nodes, self.n_nodes))
         self._penalty = config.smoothness * _difference_gram(nx, ny) + _TIKHONOV * np.eye(
             self.n_nodes
         )
+        # The kept healthy set and its normal matrix; with no point healthy that is the penalty.
+        self._healthy: BoolArray = np.zeros(n_points, dtype=bool)
+        self._healthy_lhs: FloatArray = self._penalty.copy()
 
     @property
     def n_features(self) -> int:
@@ -176,10 +177,11 @@ class DisplacementField:
 
     def _healthy_matrix(self, healthy: BoolArray) -> FloatArray:
         """The first fit's normal matrix, kept while the set of healthy points stays the same."""
-        if self._healthy is None or not np.array_equal(healthy, self._healthy):
-            self._healthy = healthy.copy()
+        if not np.array_equal(healthy, self._healthy):
+            # In place: this happens whenever a point is lost or re-found, all run long.
+            np.copyto(self._healthy, healthy)
             every = np.flatnonzero(healthy)
-            self._healthy_lhs = self._penalty + self._gram(every, np.ones(len(every)))
+            np.add(self._penalty, self._gram(every, np.ones(len(every))), out=self._healthy_lhs)
         return self._healthy_lhs
 
 

@@ -172,10 +172,11 @@ class Keyframes:
         return copied
 
     def replace(self, index: int, image: GreyImage, points: Points, t_s: float) -> None:
-        """Re-take keyframe `index` from `image` in place (no allocation but the thumbnail)."""
+        """Re-take keyframe `index` from `image` in place: the store allocates nothing that
+        outlives the call, so a long run's memory stays what calibration left."""
         np.copyto(self.images[index], image)
         self._stack[index] = points
-        self.thumbs[index] = _thumbnail(image)
+        np.copyto(self.thumbs[index], _thumbnail(image))
         self.taken_s[index] = t_s
 
     @property
