@@ -19,7 +19,8 @@ the zero-phase filter `sonojoint evaluate --within-trial` applies by default.
 
 Frames are the ROI crop at its own 720x574, as ``sonojoint evaluate --roi 214,44,720,574`` sees
 them (``--size512`` for the 512x512 frames of the timing benches).
-Run: ``python -m bench.baseline_paper [--quick] [--size512]``.
+Run: ``python -m bench.baseline_paper [--quick] [--size512] [--tracker JSON]`` (``--tracker``
+changes our tracker's settings, e.g. ``'{"max_level": 2}'``).
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ from .bench_pipeline import (
     SPLITS,
     Size,
     Split,
+    add_tracker_argument,
     load_clip,
     load_split,
     machine,
@@ -129,7 +131,11 @@ def ours_within_trial(recording: ArrayRecording, kind: str) -> dict[str, Any]:
     return {"rmse_deg": result.rmse_deg, "r2": result.r2, "points_kept": result.points_kept}
 
 
-def run(splits: Sequence[Split] = SPLITS, size: Size = None) -> dict[str, Any]:
+def run(
+    splits: Sequence[Split] = SPLITS, size: Size = None, tracker: TrackerConfig | None = None
+) -> dict[str, Any]:
+    """Both pipelines on `splits`; ours with `tracker` (default: the default TrackerConfig)."""
+    tracker = tracker or TrackerConfig()
     before = machine()
     t_start = time.perf_counter()
     stream_rows: dict[str, dict[str, Any]] = {}
@@ -138,7 +144,7 @@ def run(splits: Sequence[Split] = SPLITS, size: Size = None) -> dict[str, Any]:
         recordings = load_split(split, size)
         stream_rows[split.name] = {
             "paper": paper_stream(recordings, len(split.calibrate)),
-            "ours": stream_result(split, size, TrackerConfig()),
+            "ours": stream_result(split, size, tracker),
             "calibrate": list(split.calibrate),
             "test": list(split.test),
         }
@@ -223,8 +229,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="paper pipeline vs ours on the baxter-mg clips")
     parser.add_argument("--size512", action="store_true", help="the 512x512 timing frames")
     parser.add_argument("--quick", action="store_true", help="the passive split only")
+    add_tracker_argument(parser)
     args = parser.parse_args(argv)
-    report(run((PASSIVE,) if args.quick else SPLITS, BENCH_SIZE if args.size512 else None))
+    splits = (PASSIVE,) if args.quick else SPLITS
+    report(run(splits, BENCH_SIZE if args.size512 else None, TrackerConfig(**args.tracker)))
 
 
 if __name__ == "__main__":

@@ -15,6 +15,10 @@ tracking, which costs nearly all of the time, runs once and the configurations d
 what they make of the same points.
 
     python -m bench.bench_drift [--minutes 10] [--skip-stream] [--skip-session] [--full]
+        [--seed S] [--tracker JSON]
+
+`--tracker '{"max_level": 2}'` changes those TrackerConfig fields in every tracker (the default
+one and the long-session one), to measure a tracker setting on both long-session figures.
 """
 
 from __future__ import annotations
@@ -36,12 +40,15 @@ from sim_devices.participant import Participant, ParticipantConfig
 from sim_devices.phantom import Phantom, PhantomConfig
 from sonojoint.simulation import SimRecording, simulated_session
 
+from .bench_pipeline import add_tracker_argument
+
 SIZE_PX = 256
 POINTS = 400
 TARGET_STREAM_DEG = 3.0
 TARGET_RATIO = 1.3
 
 FloatArray = npt.NDArray[np.float64]
+Tracker = dict[str, Any] | None  # TrackerConfig fields to change in every tracker (--tracker)
 
 # name -> what differs from the default EstimatorConfig; "tracker": "long-session" gives the
 # configuration the long-session tracker (TrackerConfig.long_session, one shared by all that ask
@@ -58,26 +65,26 @@ CONFIGS: dict[str, dict[str, Any]] = {
 }
 
 
-def _configs(points: int = POINTS) -> dict[str, EstimatorConfig]:
+def _configs(points: int = POINTS, tracker: Tracker = None) -> dict[str, EstimatorConfig]:
+    """CONFIGS, every tracker with the `tracker` field changes (the --tracker option)."""
+    changes_all = {"max_corners": points} | (tracker or {})
+    default, long_session = TrackerConfig(**changes_all), TrackerConfig.long_session(**changes_all)
     configs = {}
     for name, changes in CONFIGS.items():
         changes = dict(changes)
         if changes.pop("settings", "default") == "long-session":
-            configs[name] = EstimatorConfig.long_session(points, **changes)
+            configs[name] = EstimatorConfig.long_session(points, tracker=long_session, **changes)
             continue
-        long_session = changes.pop("tracker", "default") == "long-session"
-        tracker = (
-            TrackerConfig.long_session(max_corners=points)
-            if long_session
-            else TrackerConfig(max_corners=points)
-        )
-        configs[name] = dataclasses.replace(EstimatorConfig(tracker=tracker), **changes)
+        chosen = long_session if changes.pop("tracker", "default") == "long-session" else default
+        configs[name] = dataclasses.replace(EstimatorConfig(tracker=chosen), **changes)
     return configs
 
 
-def _calibrate(recordings: Sequence[SimRecording], points: int = POINTS) -> dict[str, Estimator]:
+def _calibrate(
+    recordings: Sequence[SimRecording], points: int = POINTS, tracker: Tracker = None
+) -> dict[str, Estimator]:
     """One calibration per tracker setting; the models of one calibration share its tracker."""
-    configs = _configs(points)
+    configs = _configs(points, tracker)
     calibrators: dict[TrackerConfig, Calibrator] = {}
     for config in configs.values():
         if config.tracker not in calibrators:
@@ -105,12 +112,17 @@ def _estimate(
 
 
 def run_stream(
-    seed: int = 0, trials: int = 5, cycles: int = 6, size_px: int = SIZE_PX, points: int = POINTS
+    seed: int = 0,
+    trials: int = 5,
+    cycles: int = 6,
+    size_px: int = SIZE_PX,
+    points: int = POINTS,
+    tracker: Tracker = None,
 ) -> dict[str, Any]:
     """Calibrate on trial 1, estimate trials 2..n as one stream: RMSE per trial and pooled."""
     session = simulated_session(trials, seed, cycles, size_px)
     start = time.perf_counter()
-    estimators = _calibrate(session[:1], points)
+    estimators = _calibrate(session[:1], points, tracker)
     per_trial: dict[str, list[float]] = {name: [] for name in estimators}
     pooled: dict[str, list[FloatArray]] = {name: [] for name in estimators}
     for recording in session[1:]:
@@ -131,7 +143,7 @@ def run_stream(
     }
 
 
-def run_session(minutes: float = 10.0, seed: int = 0) -> dict[str, Any]:
+def run_session(minutes: float = 10.0, seed: int = 0, tracker: Tracker = None) -> dict[str, Any]:
     """Calibrate on 24 s, then a `minutes`-long trial: RMSE per minute, last over first."""
     phantom = Phantom(
         PhantomConfig.realistic(
@@ -148,7 +160,7 @@ def run_session(minutes: float = 10.0, seed: int = 0) -> dict[str, Any]:
         calibration.participant.duration_s,
     )
     start = time.perf_counter()
-    estimators = _calibrate([calibration])
+    estimators = _calibrate([calibration], tracker=tracker)
     estimates = _estimate(estimators, session.frames(), session.t_s)
     elapsed = time.perf_counter() - start
     truth = session.angle_deg  # the goniometer, as everywhere else
@@ -176,19 +188,24 @@ def run(
     stream: bool = True,
     session: bool = True,
     full: bool = False,
+    tracker: Tracker = None,
 ) -> dict[str, Any]:
     """Both measurements (what `python -m bench drift` records); `full`: the stream protocol
-    at the paper's size (18 cycles, 512 px, 1000 points) instead of the shortened demo's."""
-    result: dict[str, Any] = {"configs": CONFIGS}
+    at the paper's size (18 cycles, 512 px, 1000 points) instead of the shortened demo's;
+    `tracker`: TrackerConfig fields changed in every tracker."""
+    result: dict[str, Any] = {"configs": CONFIGS, "tracker_changes": tracker or {}}
     if stream:
-        result["stream"] = run_stream(seed, 5, 18, 512, 1000) if full else run_stream(seed)
+        size = (18, 512, 1000) if full else (6, SIZE_PX, POINTS)
+        result["stream"] = run_stream(seed, 5, *size, tracker=tracker)
     if session:
-        result["session"] = run_session(minutes, seed)
+        result["session"] = run_session(minutes, seed, tracker)
     return result
 
 
 def report(result: dict[str, Any]) -> None:
     width = max(len(name) for name in CONFIGS)
+    if result.get("tracker_changes"):
+        print(f"every tracker with {result['tracker_changes']} (--tracker)")
     if "stream" in result:
         stream = result["stream"]
         print(
@@ -234,8 +251,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         action="store_true",
         help="stream protocol at the paper's size: 18 cycles, 512 px, 1000 points (slow)",
     )
+    add_tracker_argument(parser)
     args = parser.parse_args(argv)
-    report(run(args.minutes, args.seed, not args.skip_stream, not args.skip_session, args.full))
+    stream, session = not args.skip_stream, not args.skip_session
+    report(run(args.minutes, args.seed, stream, session, args.full, args.tracker))
 
 
 if __name__ == "__main__":

@@ -35,6 +35,8 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
+import json
 import math
 import os
 import sys
@@ -199,6 +201,31 @@ def stream_result(split: Split, size: Size, tracker: TrackerConfig) -> dict[str,
         "frames": sum(r.n_frames for r in recordings),
         "frames_per_s": result.frames_per_s,
     }
+
+
+def tracker_changes(text: str) -> dict[str, Any]:
+    """`--tracker JSON`: TrackerConfig fields to change, checked by name (argparse type)."""
+    try:
+        changes = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise argparse.ArgumentTypeError(f"not JSON ({err})") from None
+    if not isinstance(changes, dict):
+        raise argparse.ArgumentTypeError('a JSON object of fields, e.g. {"max_level": 2}')
+    unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(TrackerConfig)})
+    if unknown:
+        raise argparse.ArgumentTypeError(f"not TrackerConfig fields: {', '.join(unknown)}")
+    return changes
+
+
+def add_tracker_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--tracker",
+        type=tracker_changes,
+        default={},
+        metavar="JSON",
+        help="TrackerConfig fields changed in our tracker, e.g. '{\"max_level\": 2}' "
+        "(to measure a tracker setting against the default)",
+    )
 
 
 # --- this bench ------------------------------------------------------------------------------

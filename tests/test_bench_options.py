@@ -1,0 +1,38 @@
+"""The benches' `--tracker JSON` option: checked field names, applied to every tracker."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+from bench.bench_drift import _configs
+from bench.bench_pipeline import tracker_changes
+from firmware_py.estimation.tracking import TrackerConfig
+
+
+def test_tracker_changes_are_parsed_and_checked_by_name() -> None:
+    assert tracker_changes('{"max_level": 2, "refresh_age_s": 30}') == {
+        "max_level": 2,
+        "refresh_age_s": 30,
+    }
+    for text, message in (
+        ('{"max_levl": 2}', "not TrackerConfig fields: max_levl"),
+        ("[2]", "a JSON object"),
+        ("{max_level: 2}", "not JSON"),
+    ):
+        with pytest.raises(argparse.ArgumentTypeError, match=message):
+            tracker_changes(text)
+
+
+def test_bench_drift_applies_the_changes_to_both_trackers() -> None:
+    trackers = {config.tracker for config in _configs(400, {"max_level": 2}).values()}
+    assert trackers == {
+        TrackerConfig(max_corners=400, max_level=2),
+        TrackerConfig.long_session(max_corners=400, max_level=2),
+    }
+    unchanged = {config.tracker for config in _configs(400).values()}
+    assert unchanged == {
+        TrackerConfig(max_corners=400),
+        TrackerConfig.long_session(max_corners=400),
+    }
