@@ -27,8 +27,9 @@ from .tracking import BoolArray, Keyframes, PointTracker, TrackerConfig
 FloatArray = npt.NDArray[np.float64]
 FeatureKind = Literal["points", "field"]
 # Lambda of the long-session settings (EstimatorConfig.long_session): on the common scale, the
-# smallest of 10, 100 and 1000 that holds the simulator's long sessions (docs/drift.md).
-LONG_SESSION_LAMBDA = 1000.0
+# smallest of 10, 100, 300 and 1000 that holds the simulator's long sessions on every seed
+# measured; larger costs the short real clips more (docs/drift.md).
+LONG_SESSION_LAMBDA = 300.0
 
 
 def point_features(
