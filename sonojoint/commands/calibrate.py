@@ -88,7 +88,7 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument(
         "--max-points", type=int, default=1000, metavar="N", help="Shi-Tomasi points tracked (1000)"
     )
-    add_session_arguments(p)
+    add_session_arguments(p, has_lam=False)
     p.set_defaults(run=run)  # fmt: skip
 
 

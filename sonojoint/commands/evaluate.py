@@ -57,16 +57,17 @@ def add_feature_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def add_session_arguments(p: argparse.ArgumentParser) -> None:
-    """`--long-session`, shared by evaluate, demo and train (see `estimator_config`)."""
+def add_session_arguments(p: argparse.ArgumentParser, has_lam: bool = True) -> None:
+    """`--long-session`, shared by evaluate, demo, train and calibrate (`estimator_config`).
+    `has_lam`: the command also has `--lam`, which then wins over the long-session lambda."""
+    lam = f"lambda {LONG_SESSION_LAMBDA:g}" + (" unless --lam is given" if has_lam else "")
     p.add_argument(
         "--long-session",
         action="store_true",
         help="settings for sessions of many minutes: keyframes matched without the common "
         "translation, registered only from within 1.5 px, re-taken after 30 s and expired "
-        f"at 60 s; features on one common scale; lambda {LONG_SESSION_LAMBDA:g} unless the "
-        "command's --lam is given (better on the simulator's long and full-size streams, "
-        "worse on the short real clips; docs/drift.md)",
+        f"at 60 s; features on one common scale; {lam} (better on the simulator's long and "
+        "full-size streams, worse on the short real clips; docs/drift.md)",
     )
 
 
