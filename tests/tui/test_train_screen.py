@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from textual.pilot import Pilot
 
 from firmware_py.calibration.guided import GuidedPlan
 from firmware_py.calibration.session_file import SessionWriter
@@ -28,17 +29,22 @@ from .snapshot import screen_text
 pytestmark = pytest.mark.asyncio
 
 
+async def _trained(app: CalibrationApp, pilot: Pilot[int]) -> None:
+    """Wait (at most 60 s) for the screen's training thread to report, then for the redraw."""
+    deadline = time.monotonic() + 60
+    while app.state.report is None:
+        assert time.monotonic() < deadline, "training did not finish"
+        await pilot.pause(0.1)
+    await pilot.pause(0.2)
+
+
 async def test_a_refused_model_shows_its_reason_and_is_not_saved(tmp_path: Path) -> None:
     session = write_session(tmp_path / "session", [trial(0), trial(1, angle_offset_deg=8.0)])
     state = WizardState(session_path=session)
     options = WizardOptions(sim=True, store=tmp_path / "store", max_points=150)
     app = CalibrationApp(options, state, start_at=4)
     async with app.run_test(size=(80, 24)) as pilot:
-        deadline = time.monotonic() + 60
-        while app.state.report is None:
-            assert time.monotonic() < deadline, "training did not finish"
-            await pilot.pause(0.1)
-        await pilot.pause(0.2)
+        await _trained(app, pilot)
         text = screen_text(app)
         assert "Model refused" in text and "validation RMSE" in text
         assert "trial1" in text and "trial2" in text and "mean +/- sd" in text
@@ -71,11 +77,7 @@ async def test_the_long_session_option_trains_with_those_settings_and_says_so(
     options = WizardOptions(sim=True, store=tmp_path / "store", max_points=150, long_session=True)
     app = CalibrationApp(options, WizardState(session_path=session), start_at=4)
     async with app.run_test(size=(100, 24)) as pilot:
-        deadline = time.monotonic() + 60
-        while app.state.report is None:
-            assert time.monotonic() < deadline, "training did not finish"
-            await pilot.pause(0.1)
-        await pilot.pause(0.2)
+        await _trained(app, pilot)
         assert "long-session settings" in " ".join(screen_text(app).split())
     model = app.state.report.model
     assert model.tracker == TrackerConfig.long_session(max_corners=150)
