@@ -11,6 +11,9 @@ Run: ``python -m bench.bench_can``; `run()` returns the figures.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
+from bench import parse_no_options
 from hal import can_wire as wire
 
 ANGLE_RATE_HZ = 63.0
@@ -48,7 +51,8 @@ def run(bitrate: int = BITRATE, angle_hz: float = ANGLE_RATE_HZ) -> dict[str, fl
     return out
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
+    parse_no_options("python -m bench.bench_can", __doc__, argv)
     r = run()
     print(
         f"CAN load at {r['bitrate'] / 1000:.0f} kbit/s: angle {r['angle_hz']:.0f} Hz "

@@ -11,8 +11,10 @@ protocol (the device's) with the causal ones.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from typing import Any
 
+from bench import parse_no_options
 from firmware_py.estimation.estimator import EstimatorConfig
 from firmware_py.estimation.filters import FilterConfig, delay_s
 from firmware_py.estimation.protocols import stream, within_trial
@@ -51,7 +53,8 @@ def run(
     }
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
+    parse_no_options("python -m bench.bench_filters", __doc__, argv)
     result = run()
     print(f"online vs offline filtering ({result['setup']})")
     print(f"{'filter':<36} {'delay ms':>8} {'within-trial':>16} {'stream':>8}")

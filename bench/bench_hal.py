@@ -19,10 +19,12 @@ import array
 import os
 import timeit
 import zlib
+from collections.abc import Sequence
 
 import crc32c
 import numpy as np
 
+from bench import parse_no_options
 from hal import gonio_wire, usb_wire
 
 
@@ -131,7 +133,8 @@ def run(height: int = 512, width: int = 512, n_frames: int = 20_000) -> dict[str
     }
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
+    parse_no_options("python -m bench.bench_hal", __doc__, argv)
     r = run()
     hw = "hardware" if r["usb_crc32c_hardware"] else "SOFTWARE fallback"
     print(

@@ -1,11 +1,14 @@
-"""The benches' `--tracker JSON` option: checked field names, applied to every tracker."""
+"""The benches' command lines: `--tracker JSON` (checked field names, applied to every tracker),
+and `--help` on the benches without options."""
 
 from __future__ import annotations
 
 import argparse
+from types import ModuleType
 
 import pytest
 
+from bench import bench_can, bench_filters, bench_hal
 from bench.bench_drift import _configs
 from bench.bench_pipeline import tracker_changes
 from firmware_py.estimation.tracking import TrackerConfig
@@ -36,3 +39,19 @@ def test_bench_drift_applies_the_changes_to_both_trackers() -> None:
         TrackerConfig(max_corners=400),
         TrackerConfig.long_session(max_corners=400),
     }
+
+
+@pytest.mark.parametrize("module", [bench_can, bench_hal, bench_filters])
+def test_help_describes_the_bench_and_does_not_run_it(
+    module: ModuleType, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        module.main(["--help"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage:")  # nothing of the run printed before it
+    assert f"python -m bench.{module.__name__.split('.')[-1]}" in out
+    assert (module.__doc__ or "").splitlines()[0] in out
+    with pytest.raises(SystemExit) as exit_info:
+        module.main(["--quick"])  # an option these benches do not have
+    assert exit_info.value.code == 2
