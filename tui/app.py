@@ -20,6 +20,7 @@ from typing import Any, ClassVar
 from textual.app import App
 from textual.binding import Binding, BindingType
 
+from firmware_py.runtime.calibration_heartbeat import CalibrationHeartbeat
 from hal.errors import InputError, SonojointError
 
 from .rig import Rig, open_rig
@@ -54,6 +55,8 @@ class CalibrationApp(App[int]):
         self.options = options or WizardOptions()
         self.state = state or WizardState()
         self.feed: Any = None  # the recorder's live buffers (firmware_py.calibration.recorder)
+        # The node's CALIBRATING heartbeat on the rig's bus, from the devices to going live.
+        self.heartbeat: CalibrationHeartbeat | None = None
         self.step_index = start_at
         self.exit_code = 1
 
@@ -85,7 +88,24 @@ class CalibrationApp(App[int]):
         except SonojointError:
             rig.close()
             raise
+        self.start_heartbeat(rig)
         return rig
+
+    def start_heartbeat(self, rig: Rig) -> None:
+        """Say CALIBRATING on the rig's bus until `stop_heartbeat` (going live, or the rig
+        closing). A bus that cannot be opened is shown on the devices screen, not raised:
+        calibrating needs no bus, going live does (and says so then)."""
+        self.stop_heartbeat()
+        heartbeat = CalibrationHeartbeat(rig.can_spec, self.options.node)
+        heartbeat.start()
+        self.heartbeat = heartbeat
+        rig.on_close(self.stop_heartbeat)
+
+    def stop_heartbeat(self) -> None:
+        """End the calibration on the bus (one READY heartbeat) and close that link."""
+        heartbeat, self.heartbeat = self.heartbeat, None
+        if heartbeat is not None:
+            heartbeat.stop()
 
     def start_feed(self, rig: Rig) -> Any:
         """The recorder on the rig's devices: live buffers now, a session writer when recording

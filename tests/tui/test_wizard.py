@@ -20,6 +20,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 from textual import events
@@ -28,6 +29,7 @@ from textual.pilot import Pilot
 from firmware_py.calibration.model_store import ModelStore
 from firmware_py.calibration.session_file import open_session
 from firmware_py.calibration.training import TrainingThresholds
+from hal import can_wire as wire
 from hal.can_wire import State
 from sonojoint import cli
 from tui.app import CalibrationApp
@@ -70,6 +72,16 @@ async def wait_for(pilot: Pilot[int], condition: Callable[[], bool], what: str) 
     print(f"{what}: waited {time.monotonic() - start:.1f} s, at {time.monotonic() - T0[0]:.1f} s")
 
 
+def heartbeat_states(bus: can.BusABC, node: int = 1) -> list[State]:
+    """The states of node `node`'s heartbeats queued on `bus`, in order."""
+    heartbeat = wire.database(node).get_message_by_name(wire.HEARTBEAT)
+    states = []
+    while (msg := bus.recv(timeout=0.0)) is not None:
+        if msg.arbitration_id == heartbeat.frame_id:
+            states.append(State(heartbeat.decode(msg.data, decode_choices=False)["State"]))
+    return states
+
+
 def options(store: Path) -> WizardOptions:
     return WizardOptions(
         sim=True, speed=SPEED, participant="T01", store=store, trials=2, cycles=5,
@@ -86,10 +98,15 @@ def options(store: Path) -> WizardOptions:
 async def test_whole_wizard_to_a_saved_model_that_streams(tmp_path: Path) -> None:
     T0[0] = time.monotonic()
     app = CalibrationApp(options(tmp_path))
+    # The exoskeleton's side of the bus: what the node's heartbeat says, step by step.
+    exo_side = can.Bus(interface="virtual", channel="tui-wizard-test")
     async with app.run_test(size=(80, 24)) as pilot:
-        # 1. Devices: the simulated devices, said so on screen, streaming (counters move).
+        # 1. Devices: the simulated devices, said so on screen, streaming (counters move), and
+        # the node on the bus saying CALIBRATING.
         await wait_for(pilot, lambda: app.state.rig is not None, "the devices")
         await wait_for(pilot, lambda: app.state.rig.probe.health.samples > 5, "probe frames")
+        await wait_for(pilot, lambda: "CAN: heartbeat CALIBRATING" in screen_text(app),
+                       "the calibration heartbeat")  # fmt: skip
         text = screen_text(app)
         assert "Simulated devices (--sim)" in text and "LF11-5H60-A3" in text
         await press(pilot, "enter")
@@ -170,6 +187,14 @@ async def test_whole_wizard_to_a_saved_model_that_streams(tmp_path: Path) -> Non
               f"probe frames dropped so far: {drops}")  # fmt: skip
         assert len(errors) > 50
         await press(pilot, "q")
+
+    # The bus heard CALIBRATING from the devices screen on, READY when the wizard went live,
+    # then the loop's own states (it boots again: READY, RUNNING, ..., STOPPED).
+    states = heartbeat_states(exo_side)
+    exo_side.shutdown()
+    first_running = states.index(State.RUNNING)
+    assert states[0] is State.CALIBRATING and State.CALIBRATING not in states[first_running:]
+    assert State.READY in states[:first_running] and states[-1] is State.STOPPED
 
     print(f"app closed at {time.monotonic() - T0[0]:.1f} s")
     # What the wizard left behind: a complete session, one model in the store.

@@ -118,9 +118,11 @@ class DevicesScreen(StepScreen):
             dt = now - self._last[0]
             rates = [f"{(c - c0) / dt:.0f}/s" for c, c0 in zip(counts, self._last[1], strict=True)]
         self._last = (now, counts)
+        heartbeat = self.wizard.heartbeat
         self.query_one("#health", Static).update(
             f"probe {rates[0]}: {health_line(rig.probe)}\n"
-            f"goniometer {rates[1]}: {health_line(rig.goniometer)}"
+            f"goniometer {rates[1]}: {health_line(rig.goniometer)}\n"
+            f"CAN: {heartbeat.status if heartbeat is not None else 'no heartbeat'}"
         )
 
     def action_next(self) -> None:

@@ -76,6 +76,7 @@ class GoLiveScreen(StepScreen):
         ref, path, estimator, fs_hz = wizard.save_model()
         self.state.model_ref, self.state.model_path = ref, path
         wizard.stop_feed()
+        wizard.stop_heartbeat()  # the calibration ends on the bus; the loop boots its own link
         runtime = LiveRuntime(
             rig.probe,
             estimator,
