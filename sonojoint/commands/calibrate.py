@@ -57,9 +57,16 @@ def add_parser(subparsers: Any) -> None:
         help="target cycles per trial, 4 s each; the first 2 and the last are "
         "dropped in training (18)",
     )
-    p.add_argument("--rest", type=float, metavar="S", help="rest between trials, s (10)")
+    # Both spellings, so that a `sonojoint record` command line works here too.
     p.add_argument(
-        "--countdown", type=float, metavar="S", help="countdown before each trial, s (3)"
+        "--rest", "--rest-s", type=float, metavar="S", help="rest between trials, s (10)"
+    )
+    p.add_argument(
+        "--countdown",
+        "--countdown-s",
+        type=float,
+        metavar="S",
+        help="countdown before each trial, s (3)",
     )
     p.add_argument("--seed", type=int, default=0, help="target amplitudes; simulated participant")
     p.add_argument("--vid", type=lambda s: int(s, 16), help="probe bridge USB vendor id (hex)")

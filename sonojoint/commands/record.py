@@ -70,8 +70,17 @@ def add_parser(subparsers: Any) -> None:
         "--cycles", type=int, default=18, metavar="C", help="target cycles per trial (default 18)"
     )
     p.add_argument("--period-s", type=float, default=4.0, help="target period (default 4 s)")
-    p.add_argument("--rest-s", type=float, default=10.0, help="rest between trials (default 10)")
-    p.add_argument("--countdown-s", type=float, default=3.0, help="before each trial (default 3)")
+    # Both spellings, so that a `sonojoint calibrate` command line works here too.
+    p.add_argument(
+        "--rest-s", "--rest", type=float, default=10.0, help="rest between trials (default 10)"
+    )
+    p.add_argument(
+        "--countdown-s",
+        "--countdown",
+        type=float,
+        default=3.0,
+        help="before each trial (default 3)",
+    )
     p.add_argument(
         "--speed", type=float, metavar="X", help="with --sim: run X times faster than real time"
     )

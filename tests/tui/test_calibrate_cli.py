@@ -44,3 +44,13 @@ def test_long_session_reaches_the_wizard_options() -> None:
     parser = cli.build_parser()
     assert options_from(parser.parse_args(["calibrate", "--sim", "--long-session"])).long_session
     assert not options_from(parser.parse_args(["calibrate", "--sim"])).long_session
+
+
+def test_record_and_calibrate_take_the_same_spellings_of_rest_and_countdown() -> None:
+    parser = cli.build_parser()
+    for rest, countdown in (("--rest", "--countdown"), ("--rest-s", "--countdown-s")):
+        calibrate = parser.parse_args(["calibrate", "--sim", rest, "2.5", countdown, "0.5"])
+        options = options_from(calibrate)
+        assert (options.rest_s, options.countdown_s) == (2.5, 0.5)
+        record = parser.parse_args(["record", "out", "--sim", rest, "2.5", countdown, "0.5"])
+        assert (record.rest_s, record.countdown_s) == (2.5, 0.5)
