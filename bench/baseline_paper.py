@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from firmware_py.estimation.estimator import EstimatorConfig
+from firmware_py.estimation.estimator import PAPER_LAMBDA, EstimatorConfig
 from firmware_py.estimation.filters import FilterConfig
 from firmware_py.estimation.metrics import r2, rmse
 from firmware_py.estimation.protocols import split_train_validation, within_trial
@@ -45,6 +45,7 @@ from firmware_py.estimation.tracking import TrackerConfig
 
 from .bench_pipeline import (
     BENCH_SIZE,
+    MORE_SPLITS,
     PASSIVE,
     SPLITS,
     Size,
@@ -62,7 +63,6 @@ from .bench_pipeline import (
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
-PAPER_LAMBDA = 10.0
 CORNERS: dict[str, Any] = {
     "maxCorners": 1000,
     "qualityLevel": 0.01,
@@ -204,6 +204,9 @@ def report(result: dict[str, Any]) -> None:
             rows,
         )
     )
+    paper_sum = sum(row["paper"]["rmse_deg"] for row in result["stream"].values())
+    ours_sum = sum(row["ours"]["rmse_deg"] for row in result["stream"].values())
+    print(f"summed over {len(rows)} splits: paper {paper_sum:.2f} deg, ours {ours_sum:.2f} deg")
     print(
         "\nWithin-trial (first 4/5 train, last 1/5 validate; a one-way sweep: extrapolation): "
         "RMSE deg / R^2"
@@ -229,9 +232,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="paper pipeline vs ours on the baxter-mg clips")
     parser.add_argument("--size512", action="store_true", help="the 512x512 timing frames")
     parser.add_argument("--quick", action="store_true", help="the passive split only")
+    parser.add_argument(
+        "--more-splits",
+        action="store_true",
+        help="then seven more splits of the same clips (the five reversed, isokinetic 500 run 02 "
+        "both ways; bench_pipeline.MORE_SPLITS)",
+    )
     add_tracker_argument(parser)
     args = parser.parse_args(argv)
     splits = (PASSIVE,) if args.quick else SPLITS
+    splits += MORE_SPLITS if args.more_splits else ()
     report(run(splits, BENCH_SIZE if args.size512 else None, TrackerConfig(**args.tracker)))
 
 

@@ -52,16 +52,19 @@ Tracker = dict[str, Any] | None  # TrackerConfig fields to change in every track
 
 # name -> what differs from the default EstimatorConfig; "tracker": "long-session" gives the
 # configuration the long-session tracker (TrackerConfig.long_session, one shared by all that ask
-# for it), the others share the default one; "settings": "long-session" starts from
-# EstimatorConfig.long_session (that tracker, the common scale, its lambda) instead.
+# for it), the others share the default one.
 CONFIGS: dict[str, dict[str, Any]] = {
-    "default (relative, cleaned, lambda 10)": {},
-    "absolute, lambda 10 (the paper's)": {"relative_features": False, "field": None},
-    "relative, lambda 100": {"field": None, "lam": 100.0},
-    "relative, cleaned, lambda 100": {"lam": 100.0},
-    "field features, lambda 10": {"features": "field"},
+    "default (relative, cleaned, common scale, lambda 300)": {},
+    "per-feature scale, lambda 10 (default until 2026-12-17)": {"common_scale": False, "lam": 10.0},
+    "absolute, per-feature scale, lambda 10 (the paper's)": {
+        "relative_features": False,
+        "field": None,
+        "common_scale": False,
+        "lam": 10.0,
+    },
+    "common scale, lambda 100": {"lam": 100.0},
+    "field features": {"features": "field"},
     "default, long-session tracker": {"tracker": "long-session"},
-    "long-session settings (common scale)": {"settings": "long-session"},
 }
 
 
@@ -72,9 +75,6 @@ def _configs(points: int = POINTS, tracker: Tracker = None) -> dict[str, Estimat
     configs = {}
     for name, changes in CONFIGS.items():
         changes = dict(changes)
-        if changes.pop("settings", "default") == "long-session":
-            configs[name] = EstimatorConfig.long_session(points, tracker=long_session, **changes)
-            continue
         chosen = long_session if changes.pop("tracker", "default") == "long-session" else default
         configs[name] = dataclasses.replace(EstimatorConfig(tracker=chosen), **changes)
     return configs

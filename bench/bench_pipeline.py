@@ -87,13 +87,26 @@ class Split:
         return self.calibrate + self.test
 
 
-def _isokinetic(speed: str) -> Split:
-    stem = f"p6_isokinetic{speed}_01_push_"
-    return Split(f"isokinetic{speed}_01", (stem + "01", stem + "02"), (stem + "03", stem + "04"))
+def _isokinetic(speed: str, run: str = "01") -> Split:
+    stem = f"p6_isokinetic{speed}_{run}_push_"
+    return Split(f"isokinetic{speed}_{run}", (stem + "01", stem + "02"), (stem + "03", stem + "04"))
+
+
+def _reversed(split: Split) -> Split:
+    """The same clips the other way round: the later ones calibrate, the earlier ones are
+    estimated (the stream then jumps back in time between the two)."""
+    return Split(f"{split.name}_reversed", split.test, split.calibrate)
 
 
 PASSIVE = Split("passive_ROM_01", ("p6_passive_ROM_01_push_01",), ("p6_passive_ROM_01_push_02",))
 SPLITS: tuple[Split, ...] = (PASSIVE, *(_isokinetic(s) for s in ("030", "120", "210", "500")))
+# Seven more splits of the same recordings, first run on 2026-12-17 to check a default on clips
+# no setting had been chosen on: SPLITS reversed, and isokinetic 500 run 02 both ways.
+MORE_SPLITS: tuple[Split, ...] = (
+    *(_reversed(split) for split in SPLITS),
+    _isokinetic("500", "02"),
+    _reversed(_isokinetic("500", "02")),
+)
 
 
 class DataMissingError(RuntimeError):

@@ -397,9 +397,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=5, help="timing repeats (5)")
     args = parser.parse_args(argv)
     if args.selection:
-        report_selection(
-            run_selection(args.quick, args.seed, not args.no_real, args.select_frames)
-        )
+        report_selection(run_selection(args.quick, args.seed, not args.no_real, args.select_frames))
     else:
         report(run(repeats=args.repeats))
 

@@ -55,3 +55,16 @@ def test_help_describes_the_bench_and_does_not_run_it(
     with pytest.raises(SystemExit) as exit_info:
         module.main(["--quick"])  # an option these benches do not have
     assert exit_info.value.code == 2
+
+
+def test_the_more_splits_swap_calibration_and_test_or_add_run_02() -> None:
+    from bench.bench_pipeline import MORE_SPLITS, SPLITS
+
+    assert len(MORE_SPLITS) == 7
+    assert len({split.name for split in (*SPLITS, *MORE_SPLITS)}) == 12
+    for split, reversed_split in zip(SPLITS, MORE_SPLITS, strict=False):
+        assert reversed_split.name == f"{split.name}_reversed"
+        assert (reversed_split.calibrate, reversed_split.test) == (split.test, split.calibrate)
+    run_02 = MORE_SPLITS[5]
+    assert run_02.calibrate == ("p6_isokinetic500_02_push_01", "p6_isokinetic500_02_push_02")
+    assert MORE_SPLITS[6].test == run_02.calibrate

@@ -137,30 +137,33 @@ def test_feature_options_reach_the_saved_model(
     report = json.loads((tmp_path / "r.json").read_text())
     assert report["rmse_deg"] < 5.0
     assert report["features"] == (
-        "absolute points" if features == "points" else "field features (relative, 8x8 nodes)"
+        "absolute points, common scale"
+        if features == "points"
+        else "field features (relative, 8x8 nodes), common scale"
     )
 
 
-def test_long_session_settings_reach_the_saved_model_and_the_report(
+def test_the_feature_scale_and_its_lambda_reach_the_saved_model_and_the_report(
     stream_clips: list[Path], tmp_path: Path
 ) -> None:
-    from firmware_py.estimation.estimator import LONG_SESSION_LAMBDA
+    from firmware_py.estimation.estimator import COMMON_SCALE_LAMBDA, PAPER_LAMBDA
     from firmware_py.estimation.model_file import load_model
-    from firmware_py.estimation.tracking import TrackerConfig
 
     path, report_path = tmp_path / "m.npz", tmp_path / "r.json"
     argv = ["evaluate", *map(str, stream_clips), "--calibrate", "1", "--max-points", "200"]
-    assert (
-        main([*argv, "--long-session", "--save-model", str(path), "--json", str(report_path)]) == 0
-    )
-    model = load_model(path)
-    assert model.tracker == TrackerConfig.long_session(max_corners=200)
-    assert model.ridge.lam == LONG_SESSION_LAMBDA
-    assert len(set(model.ridge.feature_std[model.ridge.kept])) == 1  # one common scale
-    report = json.loads(report_path.read_text())
-    assert report["features"].endswith(", common scale; long-session tracker")
-    assert report["lambda"] == LONG_SESSION_LAMBDA
-    assert report["rmse_deg"] < 5.0
-    # An explicit --lam wins over the long-session lambda.
-    assert main([*argv, "--long-session", "--lam", "3", "--json", str(report_path)]) == 0
+    for flags, lam, common in (
+        ([], COMMON_SCALE_LAMBDA, True),
+        (["--no-common-scale"], PAPER_LAMBDA, False),
+    ):
+        assert main([*argv, *flags, "--save-model", str(path), "--json", str(report_path)]) == 0
+        model = load_model(path)
+        assert model.ridge.lam == lam
+        scales = set(model.ridge.feature_std[~model.ridge.constant])
+        assert (len(scales) == 1) == common  # one scale for all, or one per feature
+        report = json.loads(report_path.read_text())
+        assert report["features"].endswith(", common scale" if common else ", per-feature scale")
+        assert report["lambda"] == lam
+        assert report["rmse_deg"] < 5.0
+    # An explicit --lam wins over the scale's own lambda.
+    assert main([*argv, "--no-common-scale", "--lam", "3", "--json", str(report_path)]) == 0
     assert json.loads(report_path.read_text())["lambda"] == 3.0

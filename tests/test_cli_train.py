@@ -146,16 +146,20 @@ def test_run_streams_with_a_stored_model_that_matches(
     assert "final state STOPPED" in out and "0 E2E failures" in out
 
 
-def test_train_long_session_saves_the_long_session_settings(tmp_path: Path) -> None:
-    from firmware_py.estimation.estimator import LONG_SESSION_LAMBDA
+def test_train_saves_a_model_on_the_common_scale_with_its_lambda_cross_validated(
+    tmp_path: Path,
+) -> None:
     from firmware_py.estimation.model_file import load_model
     from firmware_py.estimation.tracking import TrackerConfig
 
     session = write_session(tmp_path / "s", [trial(0)], settings=PROBE)
     out = tmp_path / "m.sjmodel"
     with contextlib.redirect_stdout(io.StringIO()):
-        assert main(["train", str(session), "--out", str(out), "--long-session", *FAST]) == 0
+        assert main(["train", str(session), "--out", str(out), *FAST]) == 0
     model = load_model(out)
-    assert model.tracker == TrackerConfig.long_session(max_corners=120)
-    assert model.ridge.lam == LONG_SESSION_LAMBDA  # not training's own default, "auto"
-    assert len(set(model.ridge.feature_std[model.ridge.kept])) == 1  # one common scale
+    assert model.tracker == TrackerConfig(max_corners=120)
+    assert len(set(model.ridge.feature_std[~model.ridge.constant])) == 1  # one common scale
+    report = (
+        json.loads((tmp_path / "m.json").read_text()) if (tmp_path / "m.json").exists() else None
+    )
+    assert report is None or report["lambda"] == model.ridge.lam

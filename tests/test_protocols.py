@@ -101,19 +101,24 @@ def test_slip_compensator_removes_a_slow_translation_and_keeps_fast_motion() -> 
     assert errors[-1] < 0.15 * (0.05 * t[-1])
 
 
+@pytest.mark.parametrize("common_scale", [False, True])
 @pytest.mark.parametrize("relative", [False, True])
 def test_lost_points_give_the_estimate_of_the_model_refit_without_them(
-    tmp_path: Path, relative: bool
+    tmp_path: Path, relative: bool, common_scale: bool
 ) -> None:
     """Issue 4: the exact ridge downdate, checked against a real refit on the calibration data.
 
     With relative features the refit is on the calibration's relative features of the points
-    that are left, and the live frame's common translation comes from the healthy points."""
+    that are left, and the live frame's common translation comes from the healthy points. On
+    the common scale the refit keeps the calibration's scale s (the model's penalty is
+    lam * s^2 * |w_raw|^2): it is solved directly, in raw units, with that s."""
     from firmware_py.estimation.estimator import Calibrator, point_features, relative_points
     from firmware_py.estimation.ridge import fit_ridge
 
     # Without the field cleaning, so that the refit below is on the raw point features.
-    config = dataclasses.replace(CONFIG, relative_features=relative, field=None)
+    config = dataclasses.replace(
+        CONFIG, relative_features=relative, field=None, common_scale=common_scale
+    )
     clip = open_clip(moving_clip(tmp_path, "cal", n=130))
     calibrator = Calibrator(config)
     for frame, t, angle in zip(clip.frames(), clip.t_s, clip.angle_deg, strict=True):
@@ -134,11 +139,21 @@ def test_lost_points_give_the_estimate_of_the_model_refit_without_them(
     still[lost_points] = False
     survivors = np.repeat(still[kept], 2)
     features = np.stack([point_features(p, kept, relative)[survivors] for p in calibrator.points])
-    refit = fit_ridge(features, np.asarray(calibrator.angles), config.lam)
+    angles = np.asarray(calibrator.angles)
     live = estimator.tracker.points[kept].astype(np.float64)
     if relative:
         assert estimator.relative_reference is not None
         live = relative_points(live, still[kept], estimator.relative_reference)
-    expected = float(refit.predict(live.ravel()[survivors]))
+    x = live.ravel()[survivors]
+    assert isinstance(config.lam, float)
+    if common_scale:
+        full = estimator.model
+        (scale,) = set(full.feature_std[~full.constant])  # one scale for every varying feature
+        centred = features - features.mean(axis=0)
+        penalty = config.lam * scale**2 * np.eye(features.shape[1])
+        w = np.linalg.solve(centred.T @ centred + penalty, centred.T @ (angles - angles.mean()))
+        expected = float(angles.mean() + (x - features.mean(axis=0)) @ w)
+    else:
+        expected = float(fit_ridge(features, angles, config.lam).predict(x))
     assert with_loss.angle_deg == pytest.approx(expected, abs=1e-8)
     assert np.isfinite(estimate)

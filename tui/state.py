@@ -35,9 +35,6 @@ class WizardOptions:
     node: int = 1
     sim_height_px: int = 256  # simulated probe image depth in pixels (width follows)
     max_points: int = 1000  # Shi–Tomasi corners (tests use fewer, to train faster)
-    # Train with EstimatorConfig.long_session() (as `sonojoint train --long-session`), at its
-    # lambda, instead of the defaults with lambda by cross-validation.
-    long_session: bool = False
     rest_s: float | None = None  # rest between trials; None: the plan's default
     countdown_s: float | None = None  # countdown before each trial; None: the plan's default
     live: bool = True  # False: no devices, no timers (stable snapshots of the screens)

@@ -21,15 +21,20 @@ from hal.types import GreyImage
 from .field import DisplacementField, FieldConfig
 from .filters import CausalFilter, FilterConfig
 from .recording import Recording
+from .ridge import DEFAULT_LAMBDA as RIDGE_DEFAULT_LAMBDA
 from .ridge import RidgeModel, fit_ridge
 from .tracking import BoolArray, Keyframes, PointTracker, TrackerConfig
 
 FloatArray = npt.NDArray[np.float64]
 FeatureKind = Literal["points", "field"]
-# Lambda of the long-session settings (EstimatorConfig.long_session): on the common scale, the
-# smallest of 10, 100, 300 and 1000 that holds the simulator's long sessions on every seed
-# measured; larger costs the short real clips more (docs/drift.md).
-LONG_SESSION_LAMBDA = 300.0
+# The paper's lambda, on features z-scored each by its own standard deviation (the ridge
+# module's default).
+PAPER_LAMBDA = RIDGE_DEFAULT_LAMBDA
+# The default lambda, on one common scale (`EstimatorConfig.common_scale`). Of 10, 30, 100 and
+# 300, 10 and 30 miss the simulator's full-size stream; 100 holds it by 0.04 deg on one seed of
+# three; 300 holds it with margin and does best summed over twelve real splits
+# (docs/drift.md, "One common scale by default").
+COMMON_SCALE_LAMBDA = 300.0
 
 
 def point_features(
@@ -92,7 +97,7 @@ class EstimatorConfig:
     tracker: TrackerConfig = dataclasses.field(default_factory=TrackerConfig)
     # Online: no filter by default, because any causal low-pass delays the angle (filters.py).
     filter: FilterConfig = dataclasses.field(default_factory=FilterConfig)
-    lam: float | Literal["auto"] = 10.0  # ridge lambda, or "auto" for cross-validation
+    lam: float | Literal["auto"] = COMMON_SCALE_LAMBDA  # ridge lambda, or "auto" (cross-validation)
     min_kept_points: int = 20
     # Subtract the points' common translation (estimated from the healthy points, see
     # `relative_points`): a whole-view shift (the probe slipping over the skin) and the common
@@ -110,51 +115,36 @@ class EstimatorConfig:
     # departure from the field is clipped at the Huber limit, so points sliding off their
     # tissue stop pulling the angle. None: no cleaning (field features then use the defaults).
     field: FieldConfig | None = dataclasses.field(default_factory=FieldConfig)
-    # Scale every feature by one standard deviation pooled over all of them, instead of each
-    # by its own, so that lambda penalises the weights in pixels alike. Tracking error is
-    # about the same size on every point, and a point that barely moves during calibration
-    # otherwise gets a large weight that turns its drift into degrees (docs/drift.md). Holds
-    # the simulator's long sessions; worse on the short real clips, so off by default.
-    common_scale: bool = False
-
-    @classmethod
-    def long_session(
-        cls, max_corners: int = TrackerConfig.max_corners, **overrides: Any
-    ) -> EstimatorConfig:
-        """Settings for sessions of many minutes (docs/drift.md): the long-session tracker
-        (`TrackerConfig.long_session`), features on one common scale, and lambda
-        `LONG_SESSION_LAMBDA`. On the simulator they hold the full-size stream and the
-        10-minute session within issue 2's and issue 4's targets; on the short real clips they
-        cost accuracy against the defaults. `overrides` replace any field."""
-        settings: dict[str, Any] = {
-            "tracker": TrackerConfig.long_session(max_corners=max_corners),
-            "common_scale": True,
-            "lam": LONG_SESSION_LAMBDA,
-        }
-        return cls(**(settings | overrides))
+    # Scale every feature by one standard deviation pooled over all of them (the root mean
+    # square of their standard deviations), instead of each by its own as the paper does, so
+    # that lambda penalises the weights in pixels alike. Tracking error is about the same size
+    # on every point, and a point that barely moves during calibration otherwise gets a large
+    # weight that turns its drift into degrees (docs/drift.md). With it the simulator's long
+    # sessions hold; on the real clips it costs 0.9 deg summed over the five bench splits and
+    # gains 50 deg over seven more. False, with `PAPER_LAMBDA`, is the paper's scaling.
+    common_scale: bool = True
 
     @classmethod
     def for_session(
         cls,
         max_corners: int,
-        long_session: bool = False,
         lam: float | Literal["auto"] | None = None,
-        default_lam: float | Literal["auto"] = 10.0,
+        default_lam: float | Literal["auto"] | None = None,
         **fields: Any,
     ) -> EstimatorConfig:
-        """The defaults, or `long_session`'s settings, with at most `max_corners` points and
-        `fields` replacing any setting (what `--long-session` selects in the commands and
-        the wizard). Lambda: `lam` when given, else the long-session lambda, else
-        `default_lam` (the paper's 10, or "auto" where a command cross-validates)."""
-        if long_session:
-            explicit = {} if lam is None else {"lam": lam}
-            return cls.long_session(max_corners, **explicit, **fields)
-        tracker = TrackerConfig(max_corners=max_corners)
-        return cls(tracker=tracker, lam=default_lam if lam is None else lam, **fields)
+        """The defaults with at most `max_corners` points and `fields` replacing any setting
+        (what the commands and the wizard run). Lambda: `lam` when given, else `default_lam`
+        (training's "auto"), else the scale's own: `COMMON_SCALE_LAMBDA` on the common scale,
+        `PAPER_LAMBDA` on the paper's per-feature one."""
+        if lam is None:
+            common_scale = fields.get("common_scale", cls.common_scale)
+            own = COMMON_SCALE_LAMBDA if common_scale else PAPER_LAMBDA
+            lam = own if default_lam is None else default_lam
+        return cls(tracker=TrackerConfig(max_corners=max_corners), lam=lam, **fields)
 
     def describe_features(self) -> str:
-        """One line for reports, e.g. "relative points, cleaned (8x8 field)" (then the common
-        scale, and whether the tracker has `TrackerConfig.long_session` settings)."""
+        """One line for reports, e.g. "relative points, cleaned (8x8 field), common scale"
+        (then whether the tracker has `TrackerConfig.long_session` settings)."""
         frame = "relative" if self.relative_features else "absolute"
         settings = self.field or FieldConfig()
         grid = f"{settings.grid_x}x{settings.grid_y}"
@@ -162,7 +152,7 @@ class EstimatorConfig:
             text = f"field features ({frame}, {grid} nodes)"
         else:
             text = f"{frame} points" + (f", cleaned ({grid} field)" if self.field else "")
-        text += ", common scale" if self.common_scale else ""
+        text += ", common scale" if self.common_scale else ", per-feature scale"
         long_session = TrackerConfig.long_session(max_corners=self.tracker.max_corners)
         return text + ("; long-session tracker" if self.tracker == long_session else "")
 

@@ -17,8 +17,6 @@ from typing import Any
 
 from hal.errors import InputError
 
-from .evaluate import add_session_arguments
-
 
 def add_parser(subparsers: Any) -> None:
     p = subparsers.add_parser(
@@ -95,7 +93,6 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument(
         "--max-points", type=int, default=1000, metavar="N", help="Shi-Tomasi points tracked (1000)"
     )
-    add_session_arguments(p, has_lam=False)
     p.set_defaults(run=run)  # fmt: skip
 
 
@@ -146,7 +143,6 @@ def options_from(args: argparse.Namespace) -> Any:
         node=args.node,
         sim_height_px=args.sim_height,
         max_points=args.max_points,
-        long_session=args.long_session,
         rest_s=args.rest,
         countdown_s=args.countdown,
     )

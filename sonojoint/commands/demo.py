@@ -17,7 +17,6 @@ from ..simulation import simulated_session
 from . import run as run_command
 from .evaluate import (
     add_feature_arguments,
-    add_session_arguments,
     estimator_config,
     feature_options,
 )
@@ -48,7 +47,6 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--trials", type=int, default=5)
     p.add_argument("--seed", type=int, default=0)
     add_feature_arguments(p)
-    add_session_arguments(p, has_lam=False)
     p.add_argument("--no-loop", action="store_true", help="skip the firmware loop over CAN")
     p.add_argument("--cycles", type=int, help="override: target cycles per trial")
     p.add_argument("--size", type=int, help="override: frame side in px")

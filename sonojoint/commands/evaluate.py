@@ -7,7 +7,7 @@ import dataclasses
 from pathlib import Path
 from typing import Any, Literal, cast
 
-from firmware_py.estimation.estimator import LONG_SESSION_LAMBDA, EstimatorConfig
+from firmware_py.estimation.estimator import COMMON_SCALE_LAMBDA, PAPER_LAMBDA, EstimatorConfig
 from firmware_py.estimation.field import FieldConfig
 from firmware_py.estimation.filters import FilterConfig, FilterKind, delay_s
 from firmware_py.estimation.model_file import SavedModel, save_model
@@ -31,8 +31,9 @@ strictly causally, as the device would. --within-trial: the paper's protocol per
 
 
 def add_feature_arguments(p: argparse.ArgumentParser) -> None:
-    """How points become features (`--[no-]relative-features`, `--[no-]clean`, `--features`),
-    shared by evaluate and demo; `feature_options` turns them into EstimatorConfig fields."""
+    """How points become features (`--[no-]relative-features`, `--[no-]clean`, `--features`,
+    `--[no-]common-scale`), shared by evaluate and demo; `feature_options` turns them into
+    EstimatorConfig fields."""
     p.add_argument(
         "--relative-features",
         action=argparse.BooleanOptionalAction,
@@ -55,33 +56,29 @@ def add_feature_arguments(p: argparse.ArgumentParser) -> None:
         help="points: every point's x and y (default); field: the fitted field's node "
         "displacements (better on long simulated sessions, worse on the real clips)",
     )
-
-
-def add_session_arguments(p: argparse.ArgumentParser, has_lam: bool = True) -> None:
-    """`--long-session`, shared by evaluate, demo, train and calibrate (`estimator_config`).
-    `has_lam`: the command also has `--lam`, which then wins over the long-session lambda."""
-    lam = f"lambda {LONG_SESSION_LAMBDA:g}" + (" unless --lam is given" if has_lam else "")
     p.add_argument(
-        "--long-session",
-        action="store_true",
-        help="settings for sessions of many minutes: keyframes matched without the common "
-        "translation, registered only from within 1.5 px, re-taken after 30 s and expired "
-        f"at 60 s; features on one common scale; {lam} (better on the simulator's long and "
-        "full-size streams, worse on the short real clips; docs/drift.md)",
+        "--common-scale",
+        action=argparse.BooleanOptionalAction,
+        default=EstimatorConfig.common_scale,
+        help="scale every feature by one pooled standard deviation, so that a point that "
+        "barely moves cannot get a weight that turns its drift into degrees (default: on, "
+        f"lambda {COMMON_SCALE_LAMBDA:g}); --no-common-scale z-scores each feature by its own, as "
+        f"the paper does (lambda {PAPER_LAMBDA:g}); docs/drift.md",
     )
 
 
 def estimator_config(
     args: argparse.Namespace,
     max_corners: int,
-    default_lam: float | Literal["auto"] = EstimatorConfig.lam,
+    default_lam: float | Literal["auto"] | None = None,
     **fields: Any,
 ) -> EstimatorConfig:
-    """`EstimatorConfig.for_session` from `--long-session` and `--lam` (the command may have
-    none): at most `max_corners` points, `fields` replacing any setting, and `default_lam`
-    when neither option sets lambda."""
-    lam = getattr(args, "lam", None)
-    return EstimatorConfig.for_session(max_corners, args.long_session, lam, default_lam, **fields)
+    """`EstimatorConfig.for_session` with `--lam` (the command may have none): at most
+    `max_corners` points, `fields` replacing any setting, and `default_lam` when `--lam` is
+    not given (else the scale's own lambda)."""
+    return EstimatorConfig.for_session(
+        max_corners, getattr(args, "lam", None), default_lam, **fields
+    )
 
 
 def feature_options(args: argparse.Namespace) -> dict[str, Any]:
@@ -91,6 +88,7 @@ def feature_options(args: argparse.Namespace) -> dict[str, Any]:
         "relative_features": args.relative_features,
         "features": args.features,
         "field": field,
+        "common_scale": args.common_scale,
     }
 
 
@@ -124,8 +122,8 @@ def add_parser(subparsers: Any) -> None:
         "--lam",
         type=parse_lambda,
         default=None,
-        help=f"ridge lambda on z-scored features, or 'auto' (default {EstimatorConfig.lam:g} "
-        f"as in the paper; {LONG_SESSION_LAMBDA:g} with --long-session)",
+        help=f"ridge lambda, or 'auto' (cross-validated); default {COMMON_SCALE_LAMBDA:g} on the "
+        f"common scale, {PAPER_LAMBDA:g} (the paper's) with --no-common-scale",
     )
     p.add_argument(
         "--filter",
@@ -137,7 +135,6 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--period-s", type=float, help="movement period, for cycle trimming")
     p.add_argument("--max-points", type=int, default=TrackerConfig.max_corners)
     add_feature_arguments(p)
-    add_session_arguments(p)
     p.add_argument("--json", type=Path, metavar="FILE", help="write the results as JSON")
     p.add_argument("--report", type=Path, metavar="DIR", help="write PNG figures")
     p.add_argument("--save-model", type=Path, metavar="FILE", help="save the calibrated model")

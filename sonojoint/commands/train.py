@@ -20,14 +20,13 @@ from firmware_py.calibration.training import (
     TrainingThresholds,
     train,
 )
-from firmware_py.estimation.estimator import LONG_SESSION_LAMBDA
 from firmware_py.estimation.model_file import save_model
 from firmware_py.estimation.tracking import TrackerConfig
 from hal.errors import InputError
 
 from ..progress import ProgressBar
 from ..report import plain_json, result_table
-from .evaluate import add_session_arguments, estimator_config, parse_lambda
+from .evaluate import estimator_config, parse_lambda
 
 DEFAULTS = TrainingThresholds()
 HELP = """\
@@ -68,9 +67,8 @@ def add_parser(subparsers: Any) -> None:
         "--lam",
         type=parse_lambda,
         default=None,
-        help=f"ridge lambda, or 'auto' (default; {LONG_SESSION_LAMBDA:g} with --long-session)",
+        help="ridge lambda, or 'auto' (default: cross-validated, on the common scale)",
     )
-    add_session_arguments(p)
     p.add_argument(
         "--max-points",
         type=int,

@@ -40,12 +40,6 @@ def test_help_explains_the_steps_and_options(capsys: pytest.CaptureFixture[str])
         assert text in " ".join(out.split())
 
 
-def test_long_session_reaches_the_wizard_options() -> None:
-    parser = cli.build_parser()
-    assert options_from(parser.parse_args(["calibrate", "--sim", "--long-session"])).long_session
-    assert not options_from(parser.parse_args(["calibrate", "--sim"])).long_session
-
-
 def test_record_and_calibrate_take_the_same_spellings_of_rest_and_countdown() -> None:
     parser = cli.build_parser()
     for rest, countdown in (("--rest", "--countdown"), ("--rest-s", "--countdown-s")):

@@ -17,7 +17,6 @@ from textual.pilot import Pilot
 
 from firmware_py.calibration.guided import GuidedPlan
 from firmware_py.calibration.session_file import SessionWriter
-from firmware_py.estimation.estimator import LONG_SESSION_LAMBDA
 from firmware_py.estimation.tracking import TrackerConfig
 from tui.app import CalibrationApp
 from tui.screens.train import TrainScreen
@@ -70,17 +69,13 @@ async def test_a_session_without_a_complete_trial_is_said_so_on_screen(tmp_path:
         assert app.is_running  # a failed worker is shown, it does not end the app
 
 
-async def test_the_long_session_option_trains_with_those_settings_and_says_so(
-    tmp_path: Path,
-) -> None:
+async def test_the_wizard_trains_on_the_common_scale(tmp_path: Path) -> None:
     session = write_session(tmp_path / "session", [trial(0), trial(1)])
-    options = WizardOptions(sim=True, store=tmp_path / "store", max_points=150, long_session=True)
+    options = WizardOptions(sim=True, store=tmp_path / "store", max_points=150)
     app = CalibrationApp(options, WizardState(session_path=session), start_at=4)
     async with app.run_test(size=(100, 24)) as pilot:
         await _trained(app, pilot)
-        assert "long-session settings" in " ".join(screen_text(app).split())
     model = app.state.report.model
-    assert model.tracker == TrackerConfig.long_session(max_corners=150)
-    assert model.ridge.lam == LONG_SESSION_LAMBDA  # not cross-validated
+    assert model.tracker == TrackerConfig(max_corners=150)
     varying = model.ridge.feature_std[~model.ridge.constant]
     assert np.ptp(varying) == 0.0  # one common scale

@@ -127,7 +127,6 @@ class TrainScreen(StepScreen):
         stream = (
             f"stream validation {_fmt(report.validation_rmse_deg, '.2f')} deg, "
             f"R^2 {_fmt(report.validation_r2, '.3f')}, {report.points_kept} points"
-            + (", long-session settings" if self.wizard.options.long_session else "")
         )
         if report.refusal is None:
             verdict = f"[b green]Model accepted[/]: {stream}. s saves it and goes live."
