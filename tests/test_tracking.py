@@ -78,6 +78,12 @@ def test_pause_reacquires_from_the_keyframe_that_looks_alike() -> None:
     step = tracker.update(reference, t_s=2.0)
     assert step.reacquired and step.keyframe == 0
     assert np.median(np.linalg.norm(tracker.points - tracker.keyframes.points[0], axis=1)) < 0.1
+    # Time going back (a clip recorded earlier, given later) does not follow on either.
+    tracker.update(warp(reference, dx=6.0)[0], t_s=2.0 + 1 / 63)
+    step = tracker.update(reference, t_s=1.0)
+    assert step.reacquired and step.keyframe == 0
+    # Consecutive frames are not re-acquired.
+    assert not tracker.update(reference, t_s=1.0 + 1 / 63).reacquired
 
 
 def test_too_few_corners_is_a_clear_error() -> None:

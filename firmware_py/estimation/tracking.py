@@ -85,7 +85,7 @@ class TrackerConfig:
     # (docs/drift.md). The next frame that would use it re-takes it instead, from the current
     # frame at the frame-to-frame positions (0 = never). No real clip's keyframe gets that old.
     expire_age_s: float = 60.0
-    gap_s: float = 0.1  # a pause longer than this between frames triggers re-acquisition
+    gap_s: float = 0.1  # a pause longer than this (or time going back) triggers re-acquisition
     fb_check: bool = False  # full forward-backward check each frame (slow; for comparison)
     fb_max_px: float = 1.0
 
@@ -302,11 +302,10 @@ class PointTracker:
 
     def update(self, frame: GreyImage, t_s: float | None = None) -> TrackStep:
         """Move the points onto `frame`; `t_s` (frame time) lets a pause trigger re-acquisition."""
-        gap = (
-            t_s is not None
-            and self._previous_t_s is not None
-            and t_s - self._previous_t_s > self.config.gap_s
-        )
+        # A pause, or time going back (clips given out of their recorded order): either way
+        # this frame does not follow the last one.
+        step_s = None if t_s is None or self._previous_t_s is None else t_s - self._previous_t_s
+        gap = step_s is not None and (step_s > self.config.gap_s or step_s < 0)
         self._previous_t_s = t_s
         self._frame_index += 1
         # Without frame times, the nominal frame period keeps the keyframes' ages.
