@@ -32,7 +32,7 @@ FeatureKind = Literal["points", "field"]
 PAPER_LAMBDA = RIDGE_DEFAULT_LAMBDA
 # The default lambda, on one common scale (`EstimatorConfig.common_scale`). Of 10, 30, 100 and
 # 300, 10 and 30 miss the simulator's full-size stream; 100 holds it by 0.04 deg on one seed of
-# three; 300 holds it with margin and does best summed over twelve real splits
+# three; 300 holds it with margin, at 0.65 deg more than 100 summed over twelve real splits
 # (docs/drift.md, "One common scale by default").
 COMMON_SCALE_LAMBDA = 300.0
 
@@ -120,8 +120,8 @@ class EstimatorConfig:
     # that lambda penalises the weights in pixels alike. Tracking error is about the same size
     # on every point, and a point that barely moves during calibration otherwise gets a large
     # weight that turns its drift into degrees (docs/drift.md). With it the simulator's long
-    # sessions hold; on the real clips it costs 0.9 deg summed over the five bench splits and
-    # gains 50 deg over seven more. False, with `PAPER_LAMBDA`, is the paper's scaling.
+    # sessions hold; on the real clips it is level with the per-feature scale (twelve splits).
+    # False, with `PAPER_LAMBDA`, is the paper's scaling.
     common_scale: bool = True
 
     @classmethod
