@@ -164,7 +164,7 @@ class CalibrationApp(App[int]):
         from firmware_py.calibration.training import train
         from firmware_py.estimation.estimator import EstimatorConfig
 
-        config = EstimatorConfig.for_session(self.options.max_points, default_lam="auto")
+        config = EstimatorConfig.for_session(self.options.max_points, self.options.lam)
         return train(
             recordings,
             lam=config.lam,

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 from firmware_py.calibration.training import TrainingThresholds
 from hal.calibration import GoniometerCalibration
@@ -35,6 +35,8 @@ class WizardOptions:
     node: int = 1
     sim_height_px: int = 256  # simulated probe image depth in pixels (width follows)
     max_points: int = 1000  # Shi–Tomasi corners (tests use fewer, to train faster)
+    # Ridge lambda of the trained model: cross-validated by default, as `sonojoint train`.
+    lam: float | Literal["auto"] = "auto"
     rest_s: float | None = None  # rest between trials; None: the plan's default
     countdown_s: float | None = None  # countdown before each trial; None: the plan's default
     live: bool = True  # False: no devices, no timers (stable snapshots of the screens)

@@ -15,7 +15,10 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from firmware_py.estimation.estimator import COMMON_SCALE_LAMBDA
 from hal.errors import InputError
+
+from .evaluate import parse_lambda
 
 
 def add_parser(subparsers: Any) -> None:
@@ -93,6 +96,14 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument(
         "--max-points", type=int, default=1000, metavar="N", help="Shi-Tomasi points tracked (1000)"
     )
+    p.add_argument(
+        "--lam",
+        type=parse_lambda,
+        default="auto",
+        help="ridge lambda of the trained model, or 'auto' (default: cross-validated, as "
+        f"`sonojoint train`; {COMMON_SCALE_LAMBDA:g}, the fixed default of `evaluate`, held "
+        "long sessions better, docs/drift.md)",
+    )
     p.set_defaults(run=run)  # fmt: skip
 
 
@@ -143,6 +154,7 @@ def options_from(args: argparse.Namespace) -> Any:
         node=args.node,
         sim_height_px=args.sim_height,
         max_points=args.max_points,
+        lam=args.lam,
         rest_s=args.rest,
         countdown_s=args.countdown,
     )

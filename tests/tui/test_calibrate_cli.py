@@ -48,3 +48,9 @@ def test_record_and_calibrate_take_the_same_spellings_of_rest_and_countdown() ->
         assert (options.rest_s, options.countdown_s) == (2.5, 0.5)
         record = parser.parse_args(["record", "out", "--sim", rest, "2.5", countdown, "0.5"])
         assert (record.rest_s, record.countdown_s) == (2.5, 0.5)
+
+
+def test_lam_reaches_the_wizard_options_and_defaults_to_cross_validation() -> None:
+    parser = cli.build_parser()
+    assert options_from(parser.parse_args(["calibrate", "--sim"])).lam == "auto"
+    assert options_from(parser.parse_args(["calibrate", "--sim", "--lam", "300"])).lam == 300.0

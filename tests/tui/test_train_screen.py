@@ -69,13 +69,14 @@ async def test_a_session_without_a_complete_trial_is_said_so_on_screen(tmp_path:
         assert app.is_running  # a failed worker is shown, it does not end the app
 
 
-async def test_the_wizard_trains_on_the_common_scale(tmp_path: Path) -> None:
+async def test_the_wizard_trains_on_the_common_scale_at_the_lambda_asked(tmp_path: Path) -> None:
     session = write_session(tmp_path / "session", [trial(0), trial(1)])
-    options = WizardOptions(sim=True, store=tmp_path / "store", max_points=150)
+    options = WizardOptions(sim=True, store=tmp_path / "store", max_points=150, lam=300.0)
     app = CalibrationApp(options, WizardState(session_path=session), start_at=4)
     async with app.run_test(size=(100, 24)) as pilot:
         await _trained(app, pilot)
     model = app.state.report.model
     assert model.tracker == TrackerConfig(max_corners=150)
+    assert model.ridge.lam == 300.0  # `calibrate --lam 300`, not cross-validated
     varying = model.ridge.feature_std[~model.ridge.constant]
     assert np.ptp(varying) == 0.0  # one common scale
