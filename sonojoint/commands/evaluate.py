@@ -54,7 +54,7 @@ def add_feature_arguments(p: argparse.ArgumentParser) -> None:
         choices=["points", "field"],
         default="points",
         help="points: every point's x and y (default); field: the fitted field's node "
-        "displacements (better on long simulated sessions, worse on the real clips)",
+        "displacements (worse on the real clips; docs/drift.md)",
     )
     p.add_argument(
         "--common-scale",
