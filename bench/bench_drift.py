@@ -5,7 +5,7 @@ slip 0.3 mm/min, noise, activation), 256x256 px, up to 400 points, strictly caus
 same `Estimator` the firmware runs:
 
 - stream: calibrate on trial 1, then trials 2-5 as one stream (6 cycles = 24 s each), as the
-  shortened `sonojoint demo` does; issue 2's target is <= 3 deg.
+  shortened `sonojoint demo` did until it went to 8 cycles; issue 2's target is <= 3 deg.
 - session: calibrate on one 24 s trial, then a 10-minute trial (150 cycles); issue 4's target
   is RMSE of the last minute <= 1.3x that of the first.
 

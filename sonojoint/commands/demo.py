@@ -22,8 +22,10 @@ from .evaluate import (
 )
 
 # The quick default fits in about 2 minutes on 2 cores; --full is the paper as published
-# (5 trials of 18 cycles at 512x512, about 23,000 frames, tracked twice).
-QUICK = {"cycles": 6, "size": 256, "points": 400}
+# (5 trials of 18 cycles at 512x512, about 23,000 frames, tracked twice). 8 cycles, not 6: the
+# within-trial protocol drops 3 of them, and with 6 its validation fifth was 0.6 of a cycle
+# (2.4 s), too little to stand for the paper's three validation cycles (docs/drift.md).
+QUICK = {"cycles": 8, "size": 256, "points": 400}
 FULL = {"cycles": 18, "size": 512, "points": 1000}
 
 
