@@ -146,7 +146,7 @@ def test_run_streams_with_a_stored_model_that_matches(
     assert "final state STOPPED" in out and "0 E2E failures" in out
 
 
-def test_train_saves_a_model_on_the_common_scale_with_its_lambda_cross_validated(
+def test_train_saves_a_model_on_the_common_scale_unless_told_otherwise(
     tmp_path: Path,
 ) -> None:
     from firmware_py.estimation.model_file import load_model
@@ -159,6 +159,12 @@ def test_train_saves_a_model_on_the_common_scale_with_its_lambda_cross_validated
     model = load_model(out)
     assert model.tracker == TrackerConfig(max_corners=120)
     assert len(set(model.ridge.feature_std[~model.ridge.constant])) == 1  # one common scale
+    # --no-common-scale: the paper's scaling, one scale per feature.
+    paper = tmp_path / "paper.sjmodel"
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main(["train", str(session), "--out", str(paper), "--no-common-scale", *FAST]) == 0
+    per_feature = load_model(paper).ridge
+    assert len(set(per_feature.feature_std[~per_feature.constant])) > 1
     report = (
         json.loads((tmp_path / "m.json").read_text()) if (tmp_path / "m.json").exists() else None
     )

@@ -61,9 +61,9 @@ def add_feature_arguments(p: argparse.ArgumentParser) -> None:
         action=argparse.BooleanOptionalAction,
         default=EstimatorConfig.common_scale,
         help="scale every feature by one pooled standard deviation, so that a point that "
-        "barely moves cannot get a weight that turns its drift into degrees (default: on, "
-        f"lambda {COMMON_SCALE_LAMBDA:g}); --no-common-scale z-scores each feature by its own, as "
-        f"the paper does (lambda {PAPER_LAMBDA:g}); docs/drift.md",
+        "barely moves cannot get a weight that turns its drift into degrees (default: on; "
+        f"a fixed lambda then defaults to {COMMON_SCALE_LAMBDA:g}); --no-common-scale z-scores "
+        f"each feature by its own, as the paper does (lambda {PAPER_LAMBDA:g}); docs/drift.md",
     )
 
 

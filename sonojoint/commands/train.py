@@ -26,7 +26,7 @@ from hal.errors import InputError
 
 from ..progress import ProgressBar
 from ..report import plain_json, result_table
-from .evaluate import estimator_config, parse_lambda
+from .evaluate import add_feature_arguments, estimator_config, feature_options, parse_lambda
 
 DEFAULTS = TrainingThresholds()
 HELP = """\
@@ -69,6 +69,7 @@ def add_parser(subparsers: Any) -> None:
         default=None,
         help="ridge lambda, or 'auto' (default: cross-validated, on the common scale)",
     )
+    add_feature_arguments(p)
     p.add_argument(
         "--max-points",
         type=int,
@@ -130,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
     trials, skipped = usable_trials(sessions)
     metadata = model_metadata(sessions, trials)
     thresholds = TrainingThresholds(args.min_points, args.max_rmse, args.min_r2)
-    config = estimator_config(args, args.max_points, default_lam="auto")
+    config = estimator_config(args, args.max_points, default_lam="auto", **feature_options(args))
     print(
         f"participant {metadata['participant_id']}: {len(trials)} complete trials from "
         f"{len(sessions)} session(s)" + (f"; skipped {', '.join(skipped)}" if skipped else "")

@@ -126,7 +126,8 @@ class TrainScreen(StepScreen):
             )
         stream = (
             f"stream validation {_fmt(report.validation_rmse_deg, '.2f')} deg, "
-            f"R^2 {_fmt(report.validation_r2, '.3f')}, {report.points_kept} points"
+            f"R^2 {_fmt(report.validation_r2, '.3f')}, {report.points_kept} points, "
+            f"lambda {report.model.ridge.lam:.3g}"
         )
         if report.refusal is None:
             verdict = f"[b green]Model accepted[/]: {stream}. s saves it and goes live."
