@@ -31,9 +31,9 @@ FeatureKind = Literal["points", "field"]
 # module's default).
 PAPER_LAMBDA = RIDGE_DEFAULT_LAMBDA
 # The default lambda, on one common scale (`EstimatorConfig.common_scale`). Of 10, 30, 100 and
-# 300, 10 and 30 miss the simulator's full-size stream; 100 holds it by 0.04 deg on one seed of
-# three; 300 holds it with margin, at 0.65 deg more than 100 summed over twelve real splits
-# (docs/drift.md, "One common scale by default").
+# 300, 10 and 30 miss the simulator's full-size stream, 100 misses it on two seeds of five;
+# 300 holds it on all five (worst trial 2.93), at 0.65 deg more than 100 summed over twelve
+# real splits (docs/drift.md, "One common scale by default").
 COMMON_SCALE_LAMBDA = 300.0
 
 
