@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from firmware_py.estimation.estimator import Calibrator, Estimator, EstimatorConfig
+from firmware_py.estimation.estimator import PAPER_LAMBDA, Calibrator, Estimator, EstimatorConfig
 from firmware_py.estimation.metrics import rmse
 from firmware_py.estimation.tracking import TrackerConfig
 from hal.types import GreyImage
@@ -55,12 +55,15 @@ Tracker = dict[str, Any] | None  # TrackerConfig fields to change in every track
 # for it), the others share the default one.
 CONFIGS: dict[str, dict[str, Any]] = {
     "default (relative, cleaned, common scale, lambda 300)": {},
-    "per-feature scale, lambda 10 (default until 2026-12-17)": {"common_scale": False, "lam": 10.0},
+    "per-feature scale, lambda 10 (default until 2026-12-17)": {
+        "common_scale": False,
+        "lam": PAPER_LAMBDA,
+    },
     "absolute, per-feature scale, lambda 10 (the paper's)": {
         "relative_features": False,
         "field": None,
         "common_scale": False,
-        "lam": 10.0,
+        "lam": PAPER_LAMBDA,
     },
     "common scale, lambda 100": {"lam": 100.0},
     "field features": {"features": "field"},
