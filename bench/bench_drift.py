@@ -100,17 +100,23 @@ def _calibrate(
 def _estimate(
     estimators: dict[str, Estimator], frames: Iterable[GreyImage], t_s: FloatArray
 ) -> dict[str, FloatArray]:
-    """Every configuration's estimate of every frame; each shared tracker steps once a frame."""
+    """Every configuration's estimate of every frame; each shared tracker steps once a frame.
+
+    As `Estimator.step` does: every model estimates from the tracked frame, then the tracker
+    settles it (registration), so each model sees what it would have seen alone.
+    """
     out: dict[str, list[float]] = {name: [] for name in estimators}
     stepping: dict[int, str] = {}  # one estimator per tracker steps it; the others only estimate
     for name, estimator in estimators.items():
         stepping.setdefault(id(estimator.tracker), name)
     for frame, t in zip(frames, t_s, strict=True):
         for name in stepping.values():
-            out[name].append(estimators[name].step(frame, float(t)).angle_deg)
+            out[name].append(estimators[name].observe(frame, float(t)).angle_deg)
         for name, estimator in estimators.items():
             if stepping[id(estimator.tracker)] != name:
                 out[name].append(estimator.estimate().angle_deg)
+        for name in stepping.values():  # the drift control once every model has its angle
+            estimators[name].settle()
     return {name: np.asarray(values) for name, values in out.items()}
 
 

@@ -295,9 +295,10 @@ def _test_rmse(
     estimates: dict[str, list[float]] = {name: [] for name in estimators}
     for recording in tests:
         for frame, t in zip(recording.frames(), recording.t_s, strict=True):
-            estimates[first].append(estimators[first].step(frame, float(t)).angle_deg)
+            estimates[first].append(estimators[first].observe(frame, float(t)).angle_deg)
             for name in others:
                 estimates[name].append(estimators[name].estimate().angle_deg)
+            estimators[first].settle()  # as `Estimator.step`: the drift control after the angles
     truth = np.concatenate([r.angle_deg for r in tests])
     return {name: rmse(truth, np.asarray(values)) for name, values in estimates.items()}
 

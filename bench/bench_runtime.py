@@ -1,11 +1,14 @@
 """The runtime loop per frame, against one bare LK pass, its memory over a long stream, and the
 effective latency (compute + filter delay).
 
-(a) Latency: `RuntimeLoop.step()` (track with health checks and registration, image health,
-    predict, state machine, CAN angle frame on `virtual`, link poll) at 512x512 with up to 1000
-    points, on simulated frames (sonojoint.simulation, the phantom), against ONE bare
-    `cv2.calcOpticalFlowPyrLK` (win 21, 3 levels) from the previous frame on the tracker's
-    current points, interleaved frame by frame in the same run. Median of per-frame ratios, p99.
+(a) Latency: `RuntimeLoop.step()` (track with health checks, image health, predict, state
+    machine, CAN angle frame on `virtual`, link poll, then the drift control: keyframe
+    registration) at 512x512 with up to 1000 points, on simulated frames
+    (sonojoint.simulation, the phantom), against ONE bare `cv2.calcOpticalFlowPyrLK` (win 21,
+    3 levels) from the previous frame on the tracker's current points, interleaved frame by
+    frame in the same run. Two figures: the latency (frame to its angle frame sent, which the
+    targets are about) and the whole iteration (the registration after the send included).
+    Median of per-frame ratios, p99.
 (b) Memory: the same loop fed N frames faster than real time (stream time base) at small frames
     (160 px, the HIL size), cycling a recorded trial; RSS (/proc/self/statm) after warm-up and
     at the end, and tracemalloc's net allocation between two steady-state snapshots per frame.
@@ -77,10 +80,18 @@ def _rss_bytes() -> int:
 
 
 def latency(size: int = 512, corners: int = 1000) -> dict[str, Any]:
+    """Per frame, interleaved: one bare LK pass, then one loop iteration on the same frame.
+
+    Two figures per iteration: its latency (the frame's host time, stamped when the source
+    hands it out, to just after its angle frame was sent: `Iteration.latency_ms`, what the
+    loop's histogram counts) and its whole duration (everything the frame costs, the drift
+    control that runs after the send included).
+    """
     estimator, images = _model(size, corners)
     loop, link = _loop(estimator, ListSource(images, len(images)), f"bench-rt-{os.getpid()}")
     loop.start(loop.source.read(1.0))
     step_s: list[float] = []
+    latency_ms: list[float] = []
     lk_s: list[float] = []
     previous = images[0]
     try:
@@ -89,25 +100,32 @@ def latency(size: int = 512, corners: int = 1000) -> dict[str, Any]:
             t0 = time.perf_counter()
             cv2.calcOpticalFlowPyrLK(previous, image, points, None, **LK)
             t1 = time.perf_counter()
-            loop.step()
+            record = loop.step()
             t2 = time.perf_counter()
+            assert record.latency_ms is not None
             lk_s.append(t1 - t0)
             step_s.append(t2 - t1)
+            latency_ms.append(record.latency_ms)
             previous = image
     except EndOfStreamError:
         pass
     finally:
         link.bus.shutdown()
     step = np.array(step_s[10:]) * 1e3
+    lat = np.array(latency_ms[10:])
     lk = np.array(lk_s[10:]) * 1e3
     return {
         "size": size,
         "points": int(estimator.kept.sum()),
         "frames": len(step),
+        "latency_p50_ms": float(np.median(lat)),
+        "latency_p99_ms": float(np.percentile(lat, 99)),
         "step_p50_ms": float(np.median(step)),
         "step_p99_ms": float(np.percentile(step, 99)),
         "lk_p50_ms": float(np.median(lk)),
-        "median_ratio": float(np.median(step / lk)),
+        "lk_p99_ms": float(np.percentile(lk, 99)),
+        "median_ratio": float(np.median(lat / lk)),
+        "median_ratio_whole_step": float(np.median(step / lk)),
         "target_ratio": 1.3,
         "target_p99_ms": 7.95,
         "load_avg": os.getloadavg(),
@@ -166,10 +184,10 @@ def run(frames: int = 20_000) -> dict[str, Any]:
         "latency": lat,
         "memory": mem,
         "effective_latency_ms": {
-            "compute_p50_ms": lat["step_p50_ms"],
+            "compute_p50_ms": lat["latency_p50_ms"],
             "filter": config.kind,
             "filter_delay_ms_at_0_25_hz": filt * 1e3,
-            "total_ms": lat["step_p50_ms"] + filt * 1e3,
+            "total_ms": lat["latency_p50_ms"] + filt * 1e3,
         },
     }
 
@@ -179,11 +197,15 @@ def report(r: dict[str, Any]) -> None:
     ok = lambda b: "MET" if b else "MISSED"  # noqa: E731
     print(f"\nRuntime loop (bench_runtime), {lat['size']} px, {lat['points']} points")
     print(
-        f"  step p50 {lat['step_p50_ms']:.2f} ms, p99 {lat['step_p99_ms']:.2f} ms "
-        f"(target < 7.95: {ok(lat['step_p99_ms'] < 7.95)}); bare LK p50 {lat['lk_p50_ms']:.2f} ms;"
-        f" median ratio {lat['median_ratio']:.2f}x "
-        f"(target <= 1.3: {ok(lat['median_ratio'] <= 1.3)})"
-        f"; load {lat['load_avg']}"
+        f"  latency (frame to angle frame sent) p50 {lat['latency_p50_ms']:.2f} ms, p99 "
+        f"{lat['latency_p99_ms']:.2f} ms (target < 7.95: {ok(lat['latency_p99_ms'] < 7.95)}); "
+        f"bare LK p50 {lat['lk_p50_ms']:.2f} ms, p99 {lat['lk_p99_ms']:.2f} ms; median ratio "
+        f"{lat['median_ratio']:.2f}x (target <= 1.3: {ok(lat['median_ratio'] <= 1.3)})"
+    )
+    print(
+        f"  whole iteration (drift control after the send included) p50 "
+        f"{lat['step_p50_ms']:.2f} ms, p99 {lat['step_p99_ms']:.2f} ms, median ratio "
+        f"{lat['median_ratio_whole_step']:.2f}x; load {lat['load_avg']}"
     )
     print(
         f"  memory: {mem['frames']} frames at {mem['size']} px in {mem['wall_s']:.0f} s; RSS "

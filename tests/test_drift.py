@@ -118,7 +118,8 @@ def test_relative_reference_survives_the_round_trip(tmp_path: Path) -> None:
 
 def test_models_fitted_from_one_calibration_share_its_tracker(tmp_path: Path) -> None:
     """`Calibrator.fit(fs, config)` + `Estimator.estimate()` (bench_drift's comparison) give
-    what a calibration of its own with that configuration gives."""
+    what a calibration of its own with that configuration gives: the models that share the
+    tracker estimate between its `observe` and its `settle` (the drift control)."""
     clip = open_clip(moving_clip(tmp_path, "share", n=90))
     frames = list(clip.frames())
     relative = dataclasses.replace(CONFIG, relative_features=True, lam=100.0)
@@ -133,6 +134,7 @@ def test_models_fitted_from_one_calibration_share_its_tracker(tmp_path: Path) ->
     assert relative_model.tracker is absolute_model.tracker
     assert relative_model.relative_features and not absolute_model.relative_features
     for frame, t in zip(frames[60:], clip.t_s[60:], strict=True):
-        absolute_model.step(frame, float(t))
+        absolute_model.observe(frame, float(t))
         expected = reference.step(frame, float(t)).angle_deg
         assert relative_model.estimate().angle_deg == expected
+        absolute_model.settle()

@@ -132,7 +132,9 @@ def test_lost_points_give_the_estimate_of_the_model_refit_without_them(
     estimate = estimator.step(frames[5]).angle_deg
     assert estimator.tracker.healthy[lost_points].all()
     estimator.tracker.healthy[lost_points] = False
-    with_loss = estimator.step(frames[6])
+    # observe: the estimate from the tracked points, before this frame's registration moves
+    # some of them (Estimator.step settles after the estimate).
+    with_loss = estimator.observe(frames[6])
     assert with_loss.n_healthy == int(kept.sum()) - 5
 
     still = np.ones(len(estimator.tracker.points), dtype=bool)

@@ -204,3 +204,31 @@ def test_after_a_reacquire_on_its_own_the_next_frame_is_tracked_from_that_frame(
     restored.update(second)
     error = np.linalg.norm(restored.points - _expected(start, matrix), axis=1)
     assert np.median(error[restored.healthy]) < 0.1
+
+
+def test_registration_waits_for_register_and_runs_once_per_tracked_frame() -> None:
+    """`track` moves the points by frame-to-frame LK only; `register` then re-registers a
+    share of them from the keyframe (the device sends its angle in between), once: a second
+    call, or one after a re-acquisition, has nothing to do."""
+    reference = texture(256)
+    config = TrackerConfig(max_corners=200, border_px=30)
+    tracker = PointTracker(reference, config)
+    tracker.learning = False
+    frame = warp(reference, dx=0.6, dy=-0.3)[0]
+    tracked = tracker.track(frame)
+    after_track = tracker.points.copy()
+    assert tracked.registered == 0 and not tracked.reacquired
+    done = tracker.register()
+    assert done.registered > 0.2 * tracker.n_points  # a quarter of the points, those healthy
+    assert tracker.register().registered == 0
+    # The registered share starts where frame-to-frame LK left it, and may be corrected.
+    moved = np.any(tracker.points != after_track, axis=1)
+    assert moved.sum() <= done.registered
+    # The whole frame is the two halves: a twin tracker's update lands on the same points.
+    twin = PointTracker(reference, config)
+    twin.learning = False
+    assert twin.update(frame).registered == done.registered
+    np.testing.assert_array_equal(twin.points, tracker.points)
+    tracker.track(warp(reference, dx=0.8, dy=-0.3)[0])
+    tracker.reacquire(frame)
+    assert tracker.register().registered == 0

@@ -336,15 +336,32 @@ class Estimator:
         return self.model.without_features(np.repeat(~lost, 2))  # x and y of each point
 
     def step(self, frame: GreyImage, t_s: float | None = None) -> Estimate:
-        """Track `frame`, then the angle from the points (`estimate`)."""
-        track = self.tracker.update(frame, t_s)
+        """One frame as the device runs it: `observe`, then `settle`."""
+        estimate = self.observe(frame, t_s)
+        self.settle()
+        return estimate
+
+    def observe(self, frame: GreyImage, t_s: float | None = None) -> Estimate:
+        """Track `frame` (frame-to-frame, health checks), then the angle from the points.
+
+        The drift control of this frame (`settle`) comes after: the device sends the angle
+        first, so that registration stays off the latency path (runtime/loop.py). The points
+        registered on this frame are a quarter of them, corrected by a fraction of a pixel; the
+        next frame tracks from the corrected positions.
+        """
+        track = self.tracker.track(frame, t_s)
         return self.estimate(track.reacquired)
+
+    def settle(self) -> None:
+        """The drift control of the frame `observe` last tracked (`PointTracker.register`)."""
+        self.tracker.register()
 
     def estimate(self, reacquired: bool = False) -> Estimate:
         """The angle from the tracker's current points, without tracking a frame.
 
-        `step` is `tracker.update` then this; estimators that share one tracker (models fitted
-        by one `Calibrator`) call it after one of them has stepped.
+        `observe` is `tracker.track` then this; estimators that share one tracker (models
+        fitted by one `Calibrator`) call it after one of them has observed a frame, and before
+        that one settles it.
         """
         points = self.tracker.points
         if self.slip is not None:

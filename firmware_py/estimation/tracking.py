@@ -280,6 +280,7 @@ class PointTracker:
         self._frame_index = 0
         self._now_s = t_s or 0.0
         self._restored = False
+        self._pending: GreyImage | None = None  # the frame `register` is due for
         self.refreshes = 0  # keyframes re-taken since start
         self.disagreements = 0  # registrations rejected since start: a tracking-quality signal
         self.far_frames = 0  # frames not registered: no keyframe near enough
@@ -301,7 +302,17 @@ class PointTracker:
         return int(self.healthy.sum())
 
     def update(self, frame: GreyImage, t_s: float | None = None) -> TrackStep:
-        """Move the points onto `frame`; `t_s` (frame time) lets a pause trigger re-acquisition."""
+        """One whole frame: `track`, then `register` (unless the frame was re-acquired)."""
+        step = self.track(frame, t_s)
+        return step if step.reacquired else self.register()
+
+    def track(self, frame: GreyImage, t_s: float | None = None) -> TrackStep:
+        """Move the points onto `frame` by frame-to-frame LK, with the health checks.
+
+        `t_s` (frame time) lets a pause trigger re-acquisition. The drift control (keyframes,
+        registration) is left to `register`, so that a caller with a deadline can send its
+        estimate first: the device does (runtime/loop.py), and so the offline protocols do too.
+        """
         # A pause, or time going back (clips given out of their recorded order): either way
         # this frame does not follow the last one.
         step_s = None if t_s is None or self._previous_t_s is None else t_s - self._previous_t_s
@@ -337,6 +348,7 @@ class PointTracker:
         self.points = moved
         self.healthy = ok & self._inside(moved)
         self._previous = frame
+        self._pending = None  # every point was just found from a keyframe: nothing to register
         return TrackStep(self.n_healthy, index, True, self.n_points)
 
     def _follow(self, frame: GreyImage) -> TrackStep:
@@ -347,11 +359,24 @@ class PointTracker:
             ok &= ok_back & (np.abs(back - self.points).max(axis=1) <= c.fb_max_px)
         healthy = self.healthy & ok & self._inside(moved)
         moved[~healthy] = self.points[~healthy]  # lost points keep their last trusted place
-
+        self.points, self.healthy = moved, healthy
         registering = c.register_share > 0 and (c.register_while_learning or not self.learning)
-        if not (self.learning or registering):
-            self.points, self.healthy = moved, healthy
+        self._pending = frame if self.learning or registering else None
+        return TrackStep(self.n_healthy, -1, False, 0)
+
+    def register(self) -> TrackStep:
+        """The drift control for the frame `track` last followed (nothing after a re-acquisition).
+
+        While learning, a frame whose point configuration is new becomes a keyframe. After
+        calibration, a rotating share of the points is re-registered by LK from the nearest
+        keyframe, starting from their frame-to-frame positions (the module docstring).
+        """
+        frame, self._pending = self._pending, None
+        if frame is None:
             return TrackStep(self.n_healthy, -1, False, 0)
+        c = self.config
+        moved, healthy = self.points, self.healthy
+        registering = c.register_share > 0 and (c.register_while_learning or not self.learning)
         index, distance = self.keyframes.nearest_by_points(moved, healthy, c.shift_free_keyframes)
         registered = 0
         if self.learning and distance > self.keyframe_spacing_px:
@@ -397,8 +422,6 @@ class PointTracker:
                 if agreed and self._older_than(index, c.refresh_age_s):
                     self.keyframes.replace(index, frame, moved, self._now_s)
                     self.refreshes += 1
-        self.points = moved
-        self.healthy = healthy
         return TrackStep(self.n_healthy, index, False, registered)
 
     def _register(

@@ -1,10 +1,13 @@
 """The soft real-time loop: frames in, angle frames out, at whatever rate the frames arrive.
 
-Per iteration: read a frame (timeout: one frame period), estimate, measure health, update the
-state machine, send the fault frames the transition calls for, send the angle frame (Valid only
-in RUNNING), then `link.poll()` (reads the exoskeleton's heartbeat, sends ours at 10 Hz: a loop
-that hangs stops its heartbeat). When no frame comes, the iteration still runs, on the read's
-timeout: that is how stale frames are noticed, and the heartbeat keeps going.
+Per iteration: read a frame (timeout: one frame period), estimate (`Estimator.observe`: track
+with the health checks, features, predict), measure health, update the state machine, send the
+fault frames the transition calls for, send the angle frame (Valid only in RUNNING), then
+`link.poll()` (reads the exoskeleton's heartbeat, sends ours at 10 Hz: a loop that hangs stops
+its heartbeat), and last the frame's drift control (`Estimator.settle`: keyframe registration),
+which the next frame tracks from but this frame's angle need not wait for. When no frame comes,
+the iteration still runs, on the read's timeout: that is how stale frames are noticed, and the
+heartbeat keeps going.
 
 Time: latency is measured on the host clock (`Frame.host_time_ns` to just after the angle
 frame's send). Everything the state machine and the bus see (stale detection, heartbeat
@@ -83,6 +86,7 @@ class Iteration:
     transition: Transition | None
     angle_sent: bool  # an angle frame left (the send did not fail)
     valid: bool  # ... flagged valid
+    latency_ms: float | None  # frame host time to just after its angle frame was sent, or None
 
 
 @dataclass
@@ -296,7 +300,7 @@ class RuntimeLoop:
             self._last_frame_t_s = self._t_s
             self._measure_lead(frame)
             pixels = frame.pixels
-            estimate = self.estimator.step(pixels, self._t_s)
+            estimate = self.estimator.observe(pixels, self._t_s)
             angle = estimate.angle_deg
             out_of_range = not (math.isfinite(angle) and abs(angle) <= c.angle_limit_deg)
             health = Health(
@@ -324,16 +328,22 @@ class RuntimeLoop:
             if frame is not None or health.stale:
                 valid = self.sm.valid_now and frame is not None
                 sent = self._send_angle(valid, health.stale, out_of_range, estimate)
+            latency_ms = None
             if frame is not None:
-                self.latency.add((self._clock_ns() - frame.host_time_ns) * 1e-6)
+                latency_ms = (self._clock_ns() - frame.host_time_ns) * 1e-6
+                self.latency.add(latency_ms)
             self._heartbeat()
+        if frame is not None:
+            # The drift control of this frame, after its angle is out: off the latency path,
+            # inside the iteration (the deadline and the watchdog cover it).
+            self.estimator.settle()
         self.stats.iterations += 1
         self.stats.state_iterations[self.sm.state.name] += 1
         if frame is not None and time.perf_counter() - work_start > c.period_s:
             self.stats.overruns += 1
         record = Iteration(
             self._iteration, self._t_s, frame, estimate, health, self.sm.state, transition,
-            sent, valid and sent,
+            sent, valid and sent, latency_ms,
         )  # fmt: skip
         self._iteration += 1
         if self.on_iteration is not None:

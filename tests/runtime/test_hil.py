@@ -124,6 +124,38 @@ def test_clean_run(rig_factory: Callable[..., Rig]) -> None:
     assert_safe(rig)
 
 
+def test_the_angle_leaves_before_the_frames_drift_control(rig_factory: Callable[..., Rig]) -> None:
+    """Registration (the drift control) runs every frame, after the frame's angle is sent: it
+    is off the latency path, and the angle sent is the one of the tracked points before it."""
+    rig = rig_factory(max_frames=40)
+    tracker = rig.loop.estimator.tracker
+    events: list[tuple[str, int]] = []
+    send, register = rig.link.send_angle, tracker.register
+
+    def logged_send(report: object) -> None:
+        events.append(("send", rig.loop.stats.frames))
+        send(report)  # type: ignore[arg-type]
+
+    registered: list[int] = []
+
+    def logged_register() -> object:
+        step = register()
+        events.append(("register", rig.loop.stats.frames))
+        registered.append(step.registered)
+        return step
+
+    rig.link.send_angle = logged_send  # type: ignore[method-assign]
+    tracker.register = logged_register  # type: ignore[method-assign]
+    rig.run()
+    frames = rig.loop.stats.frames
+    assert frames == 40
+    *per_frame, stopped = [kind for kind, _ in events]
+    assert per_frame == ["send", "register"] * frames and stopped == "send"  # the STOPPED frame
+    assert [frame for kind, frame in events if kind == "register"] == list(range(1, frames + 1))
+    assert min(registered) > 0  # a share of the points, every frame
+    assert_safe(rig)
+
+
 @pytest.mark.parametrize(
     ("mode", "code"),
     [("frozen", ErrorCode.IMAGE_BLANK_OR_FROZEN), ("blank", ErrorCode.IMAGE_BLANK_OR_FROZEN)],
