@@ -79,15 +79,20 @@ def _rss_bytes() -> int:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
-def latency(size: int = 512, corners: int = 1000) -> dict[str, Any]:
+def latency(size: int = 512, corners: int = 1000, frames: int = 1500) -> dict[str, Any]:
     """Per frame, interleaved: one bare LK pass, then one loop iteration on the same frame.
+
+    The simulated test trial (one 4 s cycle) is played forward, backward, forward, ... to
+    `frames` frames: the motion stays continuous, and a p99 rests on enough frames.
 
     Two figures per iteration: its latency (the frame's host time, stamped when the source
     hands it out, to just after its angle frame was sent: `Iteration.latency_ms`, what the
     loop's histogram counts) and its whole duration (everything the frame costs, the drift
     control that runs after the send included).
     """
-    estimator, images = _model(size, corners)
+    estimator, trial = _model(size, corners)
+    there_and_back = trial + trial[-2:0:-1]
+    images = [there_and_back[i % len(there_and_back)] for i in range(frames)]
     loop, link = _loop(estimator, ListSource(images, len(images)), f"bench-rt-{os.getpid()}")
     loop.start(loop.source.read(1.0))
     step_s: list[float] = []

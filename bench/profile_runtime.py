@@ -1,8 +1,9 @@
 """Where one runtime loop iteration spends its time beyond one bare LK pass, and what could go.
 
-bench_runtime measures `RuntimeLoop.step()` at 1.36-1.43x one bare `calcOpticalFlowPyrLK` pass
-(target 1.3x). This splits the step, frame by frame in one run, on the same frames as that bench
-(512x512, up to 1000 points, simulated phantom):
+bench_runtime measures a whole `RuntimeLoop.step()` at about 1.5x one bare `calcOpticalFlowPyrLK`
+pass, of which the frame's latency (frame to angle frame sent) is about 1.2x: the registration
+runs after the send. This splits the whole step, frame by frame in one run, on the frames that
+bench starts with (512x512, up to 1000 points, simulated phantom):
 
 - `f2f`: the tracker's frame-to-frame LK pass (all points, 3 levels): the bare pass itself;
 - `reg`: its registration LK pass (a quarter of the points, from the nearest keyframe, 1 level,

@@ -166,7 +166,9 @@ class DisplacementField:
         _, solved, info = lapack.dposv(lhs, rhs)
         if info != 0:
             raise np.linalg.LinAlgError(f"field normal equations not positive definite ({info})")
-        return np.asarray(solved, dtype=np.float64)
+        # LAPACK hands back Fortran order; `at_points` multiplies C-ordered nodes in a third of
+        # the time (8 instead of 25 us at 900 x 64), and it runs three times a frame.
+        return np.ascontiguousarray(solved, dtype=np.float64)
 
     def _gram(self, points: IntArray, weight: FloatArray) -> FloatArray:
         """sum over `points` of weight * a a^T, a a point's interpolation row (nodes x nodes)."""

@@ -8,7 +8,9 @@ movement reuses them instead of piling them up; a full store doubles the spacing
 itself, so that the whole calibration stays covered), and each frame a rotating share of the
 points is re-registered by LK from the nearest keyframe, starting from the frame-to-frame estimate.
 That pins the coordinates to what they were at the same posture during calibration, which is
-what the regression learned. Where speckle renews (minutes), a keyframe stops pinning anything,
+what the regression learned. A frame is two calls: `track` (frame-to-frame LK and the health
+checks) and `register` (the keyframes, the registration), so that the device can send the angle
+in between (`update` is both). Where speckle renews (minutes), a keyframe stops pinning anything,
 so after calibration one older than `expire_age_s` is re-taken from the current frame instead
 of registered from. A jump in time (or an explicit request) re-acquires every point
 from the keyframe that looks most like the new frame.
