@@ -4,7 +4,8 @@ Timing. The step is `Estimator.step` after calibration: `PointTracker.update` (f
 LK, health checks, keyframe registration) + features + ridge predict, i.e. exactly what the
 device runs per frame. The baseline is ONE bare `cv2.calcOpticalFlowPyrLK` pass (winSize 21,
 maxLevel 3, the tracker's criteria) from the previous frame to the same frame, on the points the
-default tracker holds just before its update. Frames are real ultrasound: baxter-mg passive
+default tracker's own pass gets just before its update (the healthy ones: lost points are left
+out of LK). Frames are real ultrasound: baxter-mg passive
 ROM 01, cropped to the B-mode ROI and resized to 512x512; the tracker is calibrated on push_01
 and timed on push_02 (397 frames). Within a frame, the baseline and the variants run one
 after the other in a rotating order, so load from other processes hits all of them alike; the
@@ -319,7 +320,8 @@ def time_steps(
         }
         previous = start_frame
         for i, (frame, t) in enumerate(zip(test.images, test.t_s, strict=True)):
-            points = estimators["b_default"].tracker.points.copy()
+            tracker = estimators["b_default"].tracker
+            points = tracker.points[tracker.healthy]  # what its LK pass gets: no lost points
             shift = (i + repeat) % len(names)
             for name in names[shift:] + names[:shift]:
                 if name == BASELINE:

@@ -5,10 +5,10 @@ effective latency (compute + filter delay).
     machine, CAN angle frame on `virtual`, link poll, then the drift control: keyframe
     registration) at 512x512 with up to 1000 points, on simulated frames
     (sonojoint.simulation, the phantom), against ONE bare `cv2.calcOpticalFlowPyrLK` (win 21,
-    3 levels) from the previous frame on the tracker's current points, interleaved frame by
-    frame in the same run. Two figures: the latency (frame to its angle frame sent, which the
-    targets are about) and the whole iteration (the registration after the send included).
-    Median of per-frame ratios, p99.
+    3 levels) from the previous frame on the tracker's healthy points (what its own pass gets),
+    interleaved frame by frame in the same run. Two figures: the latency (frame to its angle
+    frame sent, which the targets are about) and the whole iteration (the registration after
+    the send included). Median of per-frame ratios, p99.
 (b) Memory: the same loop fed N frames faster than real time (stream time base) at small frames
     (160 px, the HIL size), cycling a recorded trial; RSS (/proc/self/statm) after warm-up and
     at the end, and tracemalloc's net allocation between two steady-state snapshots per frame.
@@ -101,7 +101,9 @@ def latency(size: int = 512, corners: int = 1000, frames: int = 1500) -> dict[st
     previous = images[0]
     try:
         for image in images[1:]:
-            points = estimator.tracker.points.reshape(-1, 1, 2).astype(np.float32)
+            # The points the tracker's LK pass gets: the healthy ones (lost ones are left out).
+            tracker = estimator.tracker
+            points = tracker.points[tracker.healthy].reshape(-1, 1, 2).astype(np.float32)
             t0 = time.perf_counter()
             cv2.calcOpticalFlowPyrLK(previous, image, points, None, **LK)
             t1 = time.perf_counter()

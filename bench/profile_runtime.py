@@ -101,7 +101,7 @@ def profile(size: int = 512, corners: int = 1000, frames: int | None = None) -> 
     try:
         for k in range(1, n):
             image = images[k % len(images)]
-            points = tracker.points.reshape(-1, 1, 2).astype(np.float32)
+            points = tracker.points[tracker.healthy].reshape(-1, 1, 2).astype(np.float32)
             t0 = time.perf_counter()
             cv2.calcOpticalFlowPyrLK(previous, image, points, None, **LK)
             put("bare_lk", time.perf_counter() - t0)

@@ -232,3 +232,27 @@ def test_registration_waits_for_register_and_runs_once_per_tracked_frame() -> No
     tracker.track(warp(reference, dx=0.8, dy=-0.3)[0])
     tracker.reacquire(frame)
     assert tracker.register().registered == 0
+
+
+def test_lost_points_are_left_out_of_lk_and_the_others_land_where_a_full_pass_puts_them() -> None:
+    """LK runs on the healthy points only (a lost one stays lost until re-acquisition); each
+    point is tracked on its own, so the healthy points get exactly the full pass's result."""
+    import cv2
+
+    reference = texture(256)
+    tracker = PointTracker(reference, TrackerConfig(max_corners=200, border_px=30))
+    lost = np.arange(0, tracker.n_points, 5)
+    tracker.healthy[lost] = False
+    start = tracker.points.copy()
+    frame = warp(reference, dx=1.3, dy=-0.4, rotation_deg=0.5)[0]
+    tracker.track(frame)
+    c = tracker.config
+    full, _, _ = cv2.calcOpticalFlowPyrLK(
+        reference, frame, start, None, winSize=(c.win_size_px, c.win_size_px),
+        maxLevel=c.max_level, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01),
+    )  # fmt: skip
+    full = full.reshape(-1, 2)
+    healthy = tracker.healthy
+    assert not healthy[lost].any() and healthy.sum() > 0.7 * tracker.n_points
+    np.testing.assert_array_equal(tracker.points[healthy], full[healthy])
+    np.testing.assert_array_equal(tracker.points[lost], start[lost])  # kept where they were lost

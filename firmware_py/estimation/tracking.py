@@ -355,10 +355,19 @@ class PointTracker:
 
     def _follow(self, frame: GreyImage) -> TrackStep:
         c = self.config
-        moved, ok = self._lk_pass(self._previous, frame, self.points)
-        if c.fb_check:
-            back, ok_back = self._lk_pass(frame, self._previous, moved)
-            ok &= ok_back & (np.abs(back - self.points).max(axis=1) <= c.fb_max_px)
+        # A lost point stays lost until the next re-acquisition, so LK runs on the healthy
+        # points only: each point is tracked on its own, the others' results are the same.
+        alive = np.flatnonzero(self.healthy)
+        moved = self.points.copy()
+        ok = np.zeros(self.n_points, dtype=bool)
+        if alive.size:
+            start = self.points[alive]
+            tracked, ok_alive = self._lk_pass(self._previous, frame, start)
+            if c.fb_check:
+                back, ok_back = self._lk_pass(frame, self._previous, tracked)
+                ok_alive &= ok_back & (np.abs(back - start).max(axis=1) <= c.fb_max_px)
+            moved[alive] = tracked
+            ok[alive] = ok_alive
         healthy = self.healthy & ok & self._inside(moved)
         moved[~healthy] = self.points[~healthy]  # lost points keep their last trusted place
         self.points, self.healthy = moved, healthy
