@@ -147,15 +147,29 @@ def test_lost_points_give_the_estimate_of_the_model_refit_without_them(
         assert estimator.relative_reference is not None
         live = relative_points(live, still[kept], estimator.relative_reference)
     x = live.ravel()[survivors]
-    assert isinstance(config.lam, float)
+    lam = config.ridge_lambda
+    assert isinstance(lam, float)
     if common_scale:
         full = estimator.model
         (scale,) = set(full.feature_std[~full.constant])  # one scale for every varying feature
         centred = features - features.mean(axis=0)
-        penalty = config.lam * scale**2 * np.eye(features.shape[1])
+        penalty = lam * scale**2 * np.eye(features.shape[1])
         w = np.linalg.solve(centred.T @ centred + penalty, centred.T @ (angles - angles.mean()))
         expected = float(angles.mean() + (x - features.mean(axis=0)) @ w)
     else:
-        expected = float(fit_ridge(features, angles, config.lam).predict(x))
+        expected = float(fit_ridge(features, angles, lam).predict(x))
     assert with_loss.angle_deg == pytest.approx(expected, abs=1e-8)
     assert np.isfinite(estimate)
+
+
+def test_the_default_lambda_follows_the_feature_scale() -> None:
+    """lam None is the scale's own: 300 on the common scale, the paper's 10 per feature, also
+    when the scale is changed by `dataclasses.replace`; a lambda given is kept."""
+    from firmware_py.estimation.estimator import COMMON_SCALE_LAMBDA, PAPER_LAMBDA
+
+    assert EstimatorConfig().ridge_lambda == COMMON_SCALE_LAMBDA == 300.0
+    assert EstimatorConfig(common_scale=False).ridge_lambda == PAPER_LAMBDA == 10.0
+    assert dataclasses.replace(CONFIG, common_scale=False).ridge_lambda == PAPER_LAMBDA
+    assert EstimatorConfig(common_scale=False, lam=30.0).ridge_lambda == 30.0
+    assert EstimatorConfig.for_session(100, default_lam="auto").ridge_lambda == "auto"
+    assert EstimatorConfig.for_session(100, common_scale=False).ridge_lambda == PAPER_LAMBDA

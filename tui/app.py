@@ -167,7 +167,7 @@ class CalibrationApp(App[int]):
         config = EstimatorConfig.for_session(self.options.max_points, self.options.lam)
         return train(
             recordings,
-            lam=config.lam,
+            lam=config.ridge_lambda,
             config=config,
             thresholds=self.options.thresholds,
             progress=progress,

@@ -97,7 +97,9 @@ class EstimatorConfig:
     tracker: TrackerConfig = dataclasses.field(default_factory=TrackerConfig)
     # Online: no filter by default, because any causal low-pass delays the angle (filters.py).
     filter: FilterConfig = dataclasses.field(default_factory=FilterConfig)
-    lam: float | Literal["auto"] = COMMON_SCALE_LAMBDA  # ridge lambda, or "auto" (cross-validation)
+    # Ridge lambda, "auto" (cross-validation), or None: the scale's own (`ridge_lambda`), so
+    # that `common_scale=False`, given or `dataclasses.replace`d in, brings the paper's 10.
+    lam: float | Literal["auto"] | None = None
     min_kept_points: int = 20
     # Subtract the points' common translation (estimated from the healthy points, see
     # `relative_points`): a whole-view shift (the probe slipping over the skin) and the common
@@ -137,10 +139,16 @@ class EstimatorConfig:
         (training's "auto"), else the scale's own: `COMMON_SCALE_LAMBDA` on the common scale,
         `PAPER_LAMBDA` on the paper's per-feature one."""
         if lam is None:
-            common_scale = fields.get("common_scale", cls.common_scale)
-            own = COMMON_SCALE_LAMBDA if common_scale else PAPER_LAMBDA
-            lam = own if default_lam is None else default_lam
+            lam = default_lam  # None still: the scale's own (`ridge_lambda`)
         return cls(tracker=TrackerConfig(max_corners=max_corners), lam=lam, **fields)
+
+    @property
+    def ridge_lambda(self) -> float | Literal["auto"]:
+        """The lambda the fit uses: `lam`, or the scale's own when it is None
+        (`COMMON_SCALE_LAMBDA` on the common scale, `PAPER_LAMBDA` on the per-feature one)."""
+        if self.lam is not None:
+            return self.lam
+        return COMMON_SCALE_LAMBDA if self.common_scale else PAPER_LAMBDA
 
     def describe_features(self) -> str:
         """One line for reports, e.g. "relative points, cleaned (8x8 field), common scale"
@@ -248,7 +256,7 @@ class Calibrator:
         model = fit_ridge(
             features,
             angles,
-            config.lam,
+            config.ridge_lambda,
             keep_downdate=not field_features,
             common_scale=config.common_scale,
         )

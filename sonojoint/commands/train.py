@@ -141,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
         report = train(
             trials,
             n_calibrate=args.calibrate,
-            lam=config.lam,
+            lam=config.ridge_lambda,
             thresholds=thresholds,
             config=config,
             progress=progress,
