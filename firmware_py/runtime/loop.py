@@ -139,6 +139,9 @@ class RuntimeLoop:
         self.sm = StateMachine(self.config.state)
         self.images = ImageCheck(self.config.image)
         self.latency = LatencyHistogram()
+        # Each frame's whole work, the drift control after the send included: the margin to
+        # the frame period (the deadline) that the latency alone no longer shows.
+        self.work = LatencyHistogram()
         self.stats = RunStats(
             state_iterations={s.name: 0 for s in wire.State},
             state_seconds={s.name: 0.0 for s in wire.State},
@@ -339,8 +342,11 @@ class RuntimeLoop:
             self.estimator.settle()
         self.stats.iterations += 1
         self.stats.state_iterations[self.sm.state.name] += 1
-        if frame is not None and time.perf_counter() - work_start > c.period_s:
-            self.stats.overruns += 1
+        if frame is not None:
+            work_s = time.perf_counter() - work_start
+            self.work.add(work_s * 1e3)
+            if work_s > c.period_s:
+                self.stats.overruns += 1
         record = Iteration(
             self._iteration, self._t_s, frame, estimate, health, self.sm.state, transition,
             sent, valid and sent, latency_ms,
@@ -471,6 +477,12 @@ class RuntimeLoop:
                 "p99": self.latency.percentile(99),
                 "max": self.latency.max_ms,
                 "bin_ms": self.latency.bin_ms,
+            },
+            "frame_work_ms": {
+                "p50": self.work.percentile(50),
+                "p99": self.work.percentile(99),
+                "max": self.work.max_ms,
+                "bin_ms": self.work.bin_ms,
             },
             "overruns": s.overruns,
             "watchdog_expiries": s.watchdog_expiries,

@@ -226,6 +226,7 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"{summary['frames']} frames in {summary['wall_s']:.1f} s ({summary['rate_hz']:.1f}/s), "
         f"latency p50 {lat['p50']:.1f} ms p99 {lat['p99']:.1f} ms max {lat['max']:.1f} ms, "
+        f"frame work p99 {summary['frame_work_ms']['p99']:.1f} ms, "
         f"{summary['overruns']} overruns, final state {summary['final_state']} "
         f"({summary['stop_reason']})"
     )

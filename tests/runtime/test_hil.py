@@ -121,6 +121,7 @@ def test_clean_run(rig_factory: Callable[..., Rig]) -> None:
     assert rig.link.stats.exo_heartbeats > 0 and rig.loop.stats.can_send_errors == 0
     hist = rig.loop.latency
     assert hist.n == len(its) and hist.counts.sum() == hist.n
+    assert rig.loop.work.n == rig.loop.stats.frames == len(its)  # a frame's whole work, each
     assert_safe(rig)
 
 
@@ -368,6 +369,9 @@ def test_cli_run_writes_statistics(model_file: Path, tmp_path: Path) -> None:
     assert stats["exoskeleton"]["accepted_not_valid"] == 0
     assert stats["exoskeleton"]["rmse_deg"] < 3.5
     assert stats["latency_ms"]["p50"] <= stats["latency_ms"]["p99"] <= stats["latency_ms"]["max"]
+    # Each frame's whole work (its registration, after the send, included) is reported too.
+    work = stats["frame_work_ms"]
+    assert 0 < work["p50"] <= work["p99"] <= work["max"]
     seconds = stats["state_seconds"]
     # The loop watchdog is on the wall clock: on a loaded machine it may fire and rightly put
     # the loop in DEGRADED for a while. Only a run it left alone must be RUNNING throughout.
