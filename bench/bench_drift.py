@@ -97,7 +97,7 @@ def _calibrate(
     return {name: calibrators[config.tracker].fit(63.0, config) for name, config in configs.items()}
 
 
-def _estimate(
+def estimate_shared(
     estimators: dict[str, Estimator], frames: Iterable[GreyImage], t_s: FloatArray
 ) -> dict[str, FloatArray]:
     """Every configuration's estimate of every frame; each shared tracker steps once a frame.
@@ -135,7 +135,7 @@ def run_stream(
     per_trial: dict[str, list[float]] = {name: [] for name in estimators}
     pooled: dict[str, list[FloatArray]] = {name: [] for name in estimators}
     for recording in session[1:]:
-        estimates = _estimate(estimators, recording.frames(), recording.t_s)
+        estimates = estimate_shared(estimators, recording.frames(), recording.t_s)
         for name, values in estimates.items():
             per_trial[name].append(rmse(recording.angle_deg, values))
             pooled[name].append(values - recording.angle_deg)
@@ -170,7 +170,7 @@ def run_session(minutes: float = 10.0, seed: int = 0, tracker: Tracker = None) -
     )
     start = time.perf_counter()
     estimators = _calibrate([calibration], tracker=tracker)
-    estimates = _estimate(estimators, session.frames(), session.t_s)
+    estimates = estimate_shared(estimators, session.frames(), session.t_s)
     elapsed = time.perf_counter() - start
     truth = session.angle_deg  # the goniometer, as everywhere else
     since = session.t_s - session.t_s[0]

@@ -285,22 +285,19 @@ def _test_rmse(
     from firmware_py.estimation.estimator import Estimator
     from firmware_py.estimation.metrics import rmse
 
+    from .bench_drift import estimate_shared
+
     tracker = cal.calibrator.tracker
     config = cal.calibrator.config
     estimators = {
         name: Estimator(tracker, model, cal.kept, config.filter, cal.fs_hz)
         for name, model in models.items()
     }
-    first, *others = estimators
-    estimates: dict[str, list[float]] = {name: [] for name in estimators}
-    for recording in tests:
-        for frame, t in zip(recording.frames(), recording.t_s, strict=True):
-            estimates[first].append(estimators[first].observe(frame, float(t)).angle_deg)
-            for name in others:
-                estimates[name].append(estimators[name].estimate().angle_deg)
-            estimators[first].settle()  # as `Estimator.step`: the drift control after the angles
+    per_clip = [estimate_shared(estimators, r.frames(), r.t_s) for r in tests]
     truth = np.concatenate([r.angle_deg for r in tests])
-    return {name: rmse(truth, np.asarray(values)) for name, values in estimates.items()}
+    return {
+        name: rmse(truth, np.concatenate([clip[name] for clip in per_clip])) for name in estimators
+    }
 
 
 def _study(name: str, cal: _Calibration, tests: Sequence[Any], stride: int) -> dict[str, Any]:

@@ -245,7 +245,16 @@ def test_lost_points_are_left_out_of_lk_and_the_others_land_where_a_full_pass_pu
     tracker.healthy[lost] = False
     start = tracker.points.copy()
     frame = warp(reference, dx=1.3, dy=-0.4, rotation_deg=0.5)[0]
+    passed: list[int] = []  # how many points each LK pass of the tracker gets
+    lk_pass = tracker._lk_pass
+
+    def counted(source: np.ndarray, target: np.ndarray, points: np.ndarray, **kw: object) -> object:
+        passed.append(len(points))
+        return lk_pass(source, target, points, **kw)  # type: ignore[arg-type]
+
+    tracker._lk_pass = counted  # type: ignore[method-assign]
     tracker.track(frame)
+    assert passed == [tracker.n_points - len(lost)]
     c = tracker.config
     full, _, _ = cv2.calcOpticalFlowPyrLK(
         reference, frame, start, None, winSize=(c.win_size_px, c.win_size_px),

@@ -371,9 +371,14 @@ class PointTracker:
         healthy = self.healthy & ok & self._inside(moved)
         moved[~healthy] = self.points[~healthy]  # lost points keep their last trusted place
         self.points, self.healthy = moved, healthy
-        registering = c.register_share > 0 and (c.register_while_learning or not self.learning)
-        self._pending = frame if self.learning or registering else None
+        self._pending = frame if self.learning or self._registering else None
         return TrackStep(self.n_healthy, -1, False, 0)
+
+    @property
+    def _registering(self) -> bool:
+        """Does `register` re-register points now (after calibration, unless configured)?"""
+        c = self.config
+        return c.register_share > 0 and (c.register_while_learning or not self.learning)
 
     def register(self) -> TrackStep:
         """The drift control for the frame `track` last followed (nothing after a re-acquisition).
@@ -387,7 +392,7 @@ class PointTracker:
             return TrackStep(self.n_healthy, -1, False, 0)
         c = self.config
         moved, healthy = self.points, self.healthy
-        registering = c.register_share > 0 and (c.register_while_learning or not self.learning)
+        registering = self._registering
         index, distance = self.keyframes.nearest_by_points(moved, healthy, c.shift_free_keyframes)
         registered = 0
         if self.learning and distance > self.keyframe_spacing_px:
