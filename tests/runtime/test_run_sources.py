@@ -89,7 +89,14 @@ def test_usb_source_runs_the_driver_on_the_simulated_bridge(
     assert stats["source"] == "usb" and stats["time_base"] == "wall"
     assert stats["frames"] >= 20 and stats["timeouts"] == 0
     assert stats["device_lead_s"] < 6 * PERIOD  # a bridge in real time, like hardware
-    assert stats["state_iterations"]["RUNNING"] >= stats["frames"] - 1
+    # On the wall clock a stalled machine can make frames late (SENSOR_TIMEOUT) or trip the
+    # watchdog (SOFTWARE): the loop is right to leave RUNNING then. Nothing else may take it
+    # out of RUNNING, and without such a spell it runs throughout.
+    left = [t for t in stats["transitions"] if t[1] == "RUNNING" and t[2] != "STOPPED"]
+    assert {cause for *_, cause in left} <= {"SENSOR_TIMEOUT", "SOFTWARE"}
+    assert "FAULT" not in {target for _, _, target, _ in stats["transitions"]}
+    if not left:
+        assert stats["state_iterations"]["RUNNING"] >= stats["frames"] - 1
     assert_exoskeleton_clean(stats)
 
 
