@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import os
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -38,7 +39,16 @@ from firmware_py.estimation.ridge import RidgeModel, fit_ridge
 from firmware_py.estimation.tracking import TrackerConfig, detect_corners
 from hal.video import Clip, open_clip
 
-from .bench_pipeline import BENCH_SIZE, LK_PARAMS, PASSIVE, load_clip, machine, note, table
+from .bench_pipeline import (
+    BENCH_SIZE,
+    LK_PARAMS,
+    PASSIVE,
+    load_clip,
+    machine,
+    note,
+    one_opencv_thread,
+    table,
+)
 
 TARGET_FPS = 150.0
 
@@ -105,6 +115,25 @@ def decode_bare_lk(clips: Sequence[Clip]) -> int:
     return n
 
 
+def work_bound(clips: Sequence[Clip], n_frames: int) -> dict[str, float]:
+    """Frames/s that no schedule on this machine's cores could beat, from the CPU work of one
+    run with OpenCV on one thread (no pool spinning: CPU time is then work; the read-ahead
+    decoder's thread counts too): cores / (CPU seconds per frame)."""
+    cores = os.cpu_count() or 1
+    out: dict[str, float] = {}
+    with one_opencv_thread():
+        for name, job in (
+            ("decode_bare_lk", lambda: decode_bare_lk(clips)),
+            ("stream", lambda: stream(clips, 1, EstimatorConfig())),
+        ):
+            c0 = time.process_time()
+            job()
+            work_s = time.process_time() - c0
+            out[f"{name}_work_ms_per_frame"] = work_s / n_frames * 1e3
+            out[f"{name}_bound_frames_per_s"] = cores * n_frames / work_s
+    return out
+
+
 def time_cli(paths: Sequence[Path], n_frames: int) -> float | str:
     """Frames/s of `sonojoint evaluate a b --calibrate 1` in this process, or why it failed."""
     from sonojoint.cli import main as cli_main  # late: the CLI imports every command
@@ -150,6 +179,7 @@ def run(repeats: int = 3) -> dict[str, Any]:
                 f"frames/s, decode {n_frames / results['decode'][-1]:.0f}, decode + bare LK "
                 f"{n_frames / results['decode_bare_lk'][-1]:.0f}"
             )
+        work = work_bound(clips, n_frames)
         cli_fps = time_cli(paths, n_frames)
         codec = paths[0].suffix
     fit_s = float(np.median([f[0] for f in fits]))
@@ -173,6 +203,7 @@ def run(repeats: int = 3) -> dict[str, Any]:
         "stream_over_decode_bare_lk": fps["decode_bare_lk"] / fps["stream"],
         "cli_evaluate_frames_per_s": cli_fps,
         "test_rmse_deg": float(np.median(rmse)),
+        "work": work,
         "ridge": {
             "shape": list(np.shape(X)),
             "fit_lam10_s": fit_s,
@@ -217,6 +248,14 @@ def report(result: dict[str, Any]) -> None:
         f"{'MET' if result['target_met'] else 'MISSED'}; stream runs at "
         f"{1 / result['stream_over_decode_bare_lk']:.0%} of the decode + bare-LK rate; "
         f"test RMSE {result['test_rmse_deg']:.2f} deg"
+    )
+    w = result["work"]
+    print(
+        f"work bound (OpenCV on one thread, CPU time of the process): the stream is "
+        f"{w['stream_work_ms_per_frame']:.2f} ms of CPU a frame, decode + bare LK "
+        f"{w['decode_bare_lk_work_ms_per_frame']:.2f}; on {machine()['cpus']} cores no schedule "
+        f"could beat {w['stream_bound_frames_per_s']:.0f} frames/s for the stream "
+        f"({w['decode_bare_lk_bound_frames_per_s']:.0f} for decode + bare LK)"
     )
     mb, ma = result["machine_before"], result["machine_after"]
     print(

@@ -35,6 +35,7 @@ Targets: median step/LK <= 1.3x, p99 of the step < 7.95 ms (half the 15.9 ms fra
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import dataclasses
 import json
@@ -42,7 +43,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -360,6 +361,48 @@ def time_steps(
     return {"per_repeat": per_repeat, "median": _median_of_repeats(per_repeat)}
 
 
+@contextlib.contextmanager
+def one_opencv_thread() -> Iterator[None]:
+    """OpenCV on one thread for the block: its CPU time is then its work, without the spinning
+    and imbalance of a thread pool."""
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(threads)
+
+
+def work_bound(
+    calibrated: Estimator, test: ArrayRecording, start_frame: npt.NDArray[np.uint8]
+) -> dict[str, float]:
+    """CPU work per frame of the bare pass and of the step, OpenCV on one thread (medians, ms).
+
+    No schedule can finish a step on this machine in less than its work divided by the cores,
+    so `step_work_ms / cores` against the bare pass's own time on all threads (`time_steps`)
+    bounds from below the ratio any parallel version of this step could reach."""
+    estimator = copy.deepcopy(calibrated)
+    bare: list[float] = []
+    step: list[float] = []
+    previous = start_frame
+    with one_opencv_thread():
+        for frame, t in zip(test.images, test.t_s, strict=True):
+            points = estimator.tracker.points[estimator.tracker.healthy]
+            c0 = time.process_time()
+            cv2.calcOpticalFlowPyrLK(previous, frame, points, None, **LK_PARAMS)
+            c1 = time.process_time()
+            estimator.step(frame, float(t))
+            c2 = time.process_time()
+            bare.append(c1 - c0)
+            step.append(c2 - c1)
+            previous = frame
+    return {
+        "bare_work_ms": float(np.median(bare)) * 1e3,
+        "step_work_ms": float(np.median(step)) * 1e3,
+        "cores": float(os.cpu_count() or 1),
+    }
+
+
 def _median_of_repeats(per_repeat: list[dict[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for name, first in per_repeat[0].items():
@@ -424,6 +467,12 @@ def run(
     predict = predict_cost(calibrated["b_default"])
     note(f"bench_pipeline: timing {repeats} x {test.n_frames} frames, interleaved")
     timing = time_steps(calibrated, test, calib.images[-1], repeats)
+    note("bench_pipeline: the default step's work, OpenCV on one thread")
+    work = work_bound(calibrated["b_default"], test, calib.images[-1])
+    bare_wall_ms = timing["median"][BASELINE]["median_ms"]
+    work["bound_ratio"] = work["step_work_ms"] / work["cores"] / bare_wall_ms
+    work["work_ratio"] = work["step_work_ms"] / work["bare_work_ms"]
+    work["bare_speedup"] = work["bare_work_ms"] / bare_wall_ms  # of the bare pass on all threads
     note("bench_pipeline: stream accuracy")
     acc = accuracy(splits, accuracy_size)
     med = timing["median"]
@@ -435,6 +484,7 @@ def run(
         "repeats": repeats,
         "timing": timing,
         "predict": predict,
+        "work": work,
         "accuracy": acc,
         "accuracy_frame_size": size_label(accuracy_size),
         "targets": {
@@ -517,6 +567,15 @@ def report(result: dict[str, Any]) -> None:
         f"{'MET' if tg['default_ratio_met'] else 'MISSED'}; p99 {d['p99_ms']:.2f} ms < "
         f"{tg['p99_ms_max']} ms {'MET' if tg['default_p99_met'] else 'MISSED'} "
         f"(bare LK p99 {base['p99_ms']:.2f} ms in the same run)"
+    )
+    w = result["work"]
+    print(
+        f"work bound (default, OpenCV on one thread): the step is {w['step_work_ms']:.2f} ms of "
+        f"CPU a frame, the bare pass {w['bare_work_ms']:.2f}; on {w['cores']:.0f} cores no "
+        f"schedule of this step could take under {w['step_work_ms'] / w['cores']:.2f} ms, "
+        f"{w['bound_ratio']:.2f}x the bare pass on all threads ({base['median_ms']:.2f} ms, "
+        f"{w['bare_speedup']:.2f}x faster than on one); step work / bare work "
+        f"{w['work_ratio']:.2f}x"
     )
     mb, ma = result["machine_before"], result["machine_after"]
     print(
