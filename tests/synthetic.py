@@ -14,7 +14,7 @@ def texture(size: int = 256, seed: int = 0) -> npt.NDArray[np.uint8]:
     """Blurred random texture with plenty of Shi–Tomasi corners."""
     rng = np.random.default_rng(seed)
     noise = rng.random((size, size)).astype(np.float32)
-    blurred = cv2.GaussianBlur(noise, (0, 0), 2.0)
+    blurred = np.asarray(cv2.GaussianBlur(noise, (0, 0), 2.0), dtype=np.float32)
     blurred -= blurred.min()
     blurred /= blurred.max()
     return (blurred * 255).astype(np.uint8)
@@ -30,7 +30,9 @@ def warp(
     """The image stretched along x and rotated about its centre, then translated; and the 2x3
     matrix."""
     h, w = image.shape
-    matrix = cv2.getRotationMatrix2D((w / 2, h / 2), rotation_deg, 1.0)
+    matrix = np.asarray(
+        cv2.getRotationMatrix2D((w / 2, h / 2), rotation_deg, 1.0), dtype=np.float64
+    )
     matrix[:, 0] *= stretch_x
     centre = np.array([w / 2, h / 2])
     matrix[:, 2] += centre - matrix @ np.append(centre, 1.0)  # the centre stays put
@@ -38,7 +40,7 @@ def warp(
     moved = cv2.warpAffine(
         image, matrix, (w, h), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT
     )
-    return moved, matrix
+    return np.asarray(moved, dtype=np.uint8), matrix
 
 
 def write_clip(
@@ -82,12 +84,12 @@ def moving_clip(
     t_s = t0_s + np.arange(n) / 63.0
     angle = 30.0 * np.sin(2 * np.pi * 0.5 * t_s)
     centre = (size + 40) / 2
-    frames = []
+    frames: list[npt.NDArray[np.uint8]] = []
     for a in angle:
         stretch = 1.0 + a / 300.0  # +/-10 % at +/-30 deg: +/-6 px at the edges of 128 px
         matrix = np.array([[stretch, 0.0, centre * (1.0 - stretch) + a / 6.0], [0.0, 1.0, 0.0]])
         moved = cv2.warpAffine(
             base, matrix, base.shape[::-1], flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT
         )
-        frames.append(moved[20 : 20 + size, 20 : 20 + size])
+        frames.append(np.asarray(moved[20 : 20 + size, 20 : 20 + size], dtype=np.uint8))
     return write_clip(folder, name, frames, t_s, angle)

@@ -29,7 +29,8 @@ SIZE = 128
 
 def target_deg(t_s: npt.NDArray[np.float64], amplitudes: list[float]) -> npt.NDArray[np.float64]:
     cycle = np.minimum((t_s // PERIOD_S).astype(int), len(amplitudes) - 1)
-    return np.asarray(amplitudes, dtype=np.float64)[cycle] * np.sin(2 * np.pi * t_s / PERIOD_S)
+    amplitude: npt.NDArray[np.float64] = np.asarray(amplitudes, dtype=np.float64)[cycle]
+    return amplitude * np.sin(2 * np.pi * t_s / PERIOD_S)
 
 
 def trial(
