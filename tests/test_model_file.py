@@ -87,7 +87,7 @@ def _rewrite(path: Path, edit: dict[str, np.ndarray]) -> None:
     with np.load(path, allow_pickle=False) as archive:
         arrays = {name: archive[name] for name in archive.files}
     arrays.update(edit)
-    np.savez(path, **arrays)  # type: ignore[arg-type]
+    np.savez(path, **arrays)
 
 
 def test_corrupted_array_is_refused(
@@ -180,7 +180,7 @@ def _as_older_version(path: Path, version: int, edit: Callable[[dict[str, Any]],
     edit(header)
     header["sha256"] = _digest(arrays, header)
     arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
-    np.savez(path, **arrays)  # type: ignore[arg-type]
+    np.savez(path, **arrays)
 
 
 def test_a_version_2_file_reads_as_plain_point_features(

@@ -174,7 +174,7 @@ def _rewrite(path: Path, **arrays: np.ndarray) -> None:
         contents = {name: archive[name] for name in archive.files}
     contents.update(arrays)
     with path.open("wb") as handle:
-        np.savez(handle, **contents)  # type: ignore[arg-type]
+        np.savez(handle, **contents)
 
 
 def test_a_corrupted_model_is_refused(model: SavedModel, tmp_path: Path) -> None:
