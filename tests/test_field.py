@@ -9,7 +9,7 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
-from firmware_py.estimation.estimator import Calibrator, Estimator, EstimatorConfig
+from firmware_py.estimation.estimator import Calibrator, Estimator, EstimatorConfig, FeatureKind
 from firmware_py.estimation.field import DisplacementField, FieldConfig
 from firmware_py.estimation.model_file import SavedModel, load_model, save_model
 from firmware_py.estimation.tracking import TrackerConfig
@@ -165,7 +165,9 @@ def test_every_point_lost_still_gives_finite_features() -> None:
 # --- in the estimator ----------------------------------------------------------------------
 
 
-def _calibrated(tmp_path: Path, config: EstimatorConfig, name: str) -> tuple[Estimator, list]:
+def _calibrated(
+    tmp_path: Path, config: EstimatorConfig, name: str
+) -> tuple[Estimator, list[npt.NDArray[np.uint8]]]:
     clip = open_clip(moving_clip(tmp_path, name, n=90))
     frames = list(clip.frames())
     calibrator = Calibrator(config)
@@ -191,13 +193,15 @@ def test_cleaning_stops_drifted_points_from_pulling_the_angle(tmp_path: Path) ->
     assert moved_cleaned < 0.25 * moved_plain
 
 
-def _first(pair: tuple[Estimator, list]) -> tuple[Estimator, npt.NDArray[np.uint8]]:
+def _first(
+    pair: tuple[Estimator, list[npt.NDArray[np.uint8]]],
+) -> tuple[Estimator, npt.NDArray[np.uint8]]:
     estimator, frames = pair
     return estimator, frames[10]
 
 
 @pytest.mark.parametrize("features", ["points", "field"])
-def test_field_models_survive_the_round_trip(tmp_path: Path, features: str) -> None:
+def test_field_models_survive_the_round_trip(tmp_path: Path, features: FeatureKind) -> None:
     config = dataclasses.replace(
         CONFIG, relative_features=True, features=features, field=FieldConfig(grid_x=5, grid_y=4)
     )

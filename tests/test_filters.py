@@ -18,7 +18,10 @@ def _sine(f_hz: float, seconds: float = 40.0) -> tuple[np.ndarray, np.ndarray]:
 def _lag_s(reference: np.ndarray, delayed: np.ndarray, f_hz: float, t: np.ndarray) -> float:
     """Phase lag from projections on sine and cosine (steady state only)."""
     part = slice(len(t) // 2, None)
-    phase = lambda x: np.angle(np.sum(x[part] * np.exp(-2j * np.pi * f_hz * t[part])))  # noqa: E731
+
+    def phase(x: np.ndarray) -> float:
+        return float(np.angle(np.sum(x[part] * np.exp(-2j * np.pi * f_hz * t[part]))))
+
     return float((phase(reference) - phase(delayed)) / (2 * np.pi * f_hz))
 
 

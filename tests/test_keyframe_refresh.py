@@ -10,6 +10,7 @@ drift without it.
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 import pytest
@@ -54,10 +55,11 @@ def test_no_retake_while_learning_young_or_switched_off(
     the regression learns), while it is young, or when its age limit is 0."""
     reference = texture(256)
     moved = warp(reference, dx=0.3)[0]
+    switched_off: dict[str, Any] = {age_setting: 0.0}  # a field named at run time
     for case, learning, t0_s in (
         (config, True, 1.0),
         (config, False, 0.1),
-        (dataclasses.replace(config, **{age_setting: 0.0}), False, 1.0),
+        (dataclasses.replace(config, **switched_off), False, 1.0),
     ):
         tracker = PointTracker(reference, case, t_s=0.0)
         tracker.learning = learning

@@ -6,17 +6,21 @@ import numpy as np
 import pytest
 
 from firmware_py.estimation.tracking import (
+    BoolArray,
+    Points,
     PointTracker,
     TrackerConfig,
     configuration_distances,
 )
 from hal.errors import InputError
+from hal.types import GreyImage
 
 from .synthetic import texture, warp
 
 
 def _expected(points: np.ndarray, matrix: np.ndarray) -> np.ndarray:
-    return points @ matrix[:, :2].T + matrix[:, 2]
+    expected: np.ndarray = points @ matrix[:, :2].T + matrix[:, 2]
+    return expected
 
 
 @pytest.mark.parametrize(
@@ -248,9 +252,15 @@ def test_lost_points_are_left_out_of_lk_and_the_others_land_where_a_full_pass_pu
     passed: list[int] = []  # how many points each LK pass of the tracker gets
     lk_pass = tracker._lk_pass
 
-    def counted(source: np.ndarray, target: np.ndarray, points: np.ndarray, **kw: object) -> object:
+    def counted(
+        source: GreyImage,
+        target: GreyImage,
+        points: Points,
+        initial: Points | None = None,
+        level: int | None = None,
+    ) -> tuple[Points, BoolArray]:
         passed.append(len(points))
-        return lk_pass(source, target, points, **kw)  # type: ignore[arg-type]
+        return lk_pass(source, target, points, initial, level)
 
     tracker._lk_pass = counted  # type: ignore[method-assign]
     tracker.track(frame)
