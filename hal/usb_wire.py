@@ -12,9 +12,13 @@ import struct
 from typing import NamedTuple
 
 import numpy as np
-from crc32c import crc32c as checksum  # CRC-32C (Castagnoli), SSE4.2/ARMv8 CRC instructions
+from crc32c import crc32c
 
 from .types import GreyImage
+
+# The integrity check of headers and payloads: CRC-32C (Castagnoli), SSE4.2/ARMv8 CRC
+# instructions. Bound here, not imported under this name, so that it is exported (mypy).
+checksum = crc32c
 
 # -- USB layout ------------------------------------------------------------------------------
 INTERFACE_CLASS = 0xFF  # vendor specific
