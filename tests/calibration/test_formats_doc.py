@@ -18,7 +18,7 @@ DOC = Path(__file__).resolve().parents[2] / "docs" / "formats.md"
 
 def example_code() -> str:
     text = DOC.read_text()
-    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.DOTALL)
+    blocks: list[str] = re.findall(r"```python\n(.*?)```", text, flags=re.DOTALL)
     (code,) = [b for b in blocks if "np.fromfile" in b]
     return code
 

@@ -58,7 +58,7 @@ def short_plan(**kw: object) -> GuidedPlan:
 
 
 def run(protocol: GuidedProtocol, until_s: float, step_s: float = 0.1) -> list[str]:
-    phases = []
+    phases: list[str] = []
     for t in np.arange(0.0, until_s, step_s):
         phase = protocol.update(float(t))
         if not phases or phases[-1] != phase:

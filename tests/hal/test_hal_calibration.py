@@ -16,7 +16,8 @@ from sim_devices import gonio_sim as gs
 def raw_counts(core: gs.GoniometerSimCore, angles: np.ndarray) -> np.ndarray:
     """What the simulated sensor reports for given true (ch0, ch1) angles."""
     zero = np.asarray(core.config.zero_counts, dtype=float)
-    return np.rint(zero + angles @ core._sensor.T)
+    counts: np.ndarray = np.rint(zero + angles @ core._sensor.T)
+    return counts
 
 
 def test_zero_gain_and_crosstalk_are_recovered_from_single_plane_moves(tmp_path: Path) -> None:

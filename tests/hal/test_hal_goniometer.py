@@ -8,6 +8,7 @@ the simulated participant (`sim_devices.session`), as in the joint test with the
 from __future__ import annotations
 
 import itertools
+from typing import Any
 
 import pytest
 
@@ -24,7 +25,7 @@ from sim_devices import gonio_sim as gs
 from sim_devices.session import SimulatedSession
 
 
-def sim_url(session: SimulatedSession, **kw: object) -> tuple[gs.GoniometerSimCore, str]:
+def sim_url(session: SimulatedSession, **kw: Any) -> tuple[gs.GoniometerSimCore, str]:
     """The adapter sampling the session's participant, as a fast `simgonio://` URL."""
     return session.goniometer_url(**kw)
 

@@ -19,7 +19,7 @@ def write_clip(
 ) -> tuple[Path, list[float]]:
     """A small clip of the phantom (its top-left 48 x 32 px) with an angle CSV beside it."""
     path = tmp_path / "clip.avi"
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (48, 32))
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"MJPG"), fps, (48, 32))
     for k in range(n):
         image = np.ascontiguousarray(phantom.render(3.0 * k, k / fps)[:32, :48])
         writer.write(cv2.cvtColor(image, cv2.COLOR_GRAY2BGR))
