@@ -6,6 +6,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 import can
+import e2e
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -107,7 +108,7 @@ def test_counter_jump_is_rejected_then_resynchronised(rig: Rig) -> None:
     assert rig.raw_frame(_frame(0)) is Rejection.COUNTER_JUMP  # wraps 11 -> 0 is a step of 4
     bad = _frame(1)
     bad[1] |= 0x0F
-    wire.e2e.p01.e2e_p01_protect(bad, 0x181, increment_counter=False)
+    e2e.p01.e2e_p01_protect(bad, 0x181, increment_counter=False)
     assert rig.raw_frame(bad) is Rejection.BAD_COUNTER
     s = rig.exo.stats
     assert (s.counter_jumps, s.lost_frames, s.bad_counters) == (2, 1, 1)

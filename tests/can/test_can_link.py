@@ -20,6 +20,12 @@ from sim_devices.can_faults import FaultyBus
 from .helpers import Clock, channel, report, virtual
 
 
+def status_of(link: CanLink) -> LinkStatus:
+    """`link.status` read afresh: mypy keeps an attribute narrowed by an earlier `is` check
+    through the calls that change it, and would report the next check as non-overlapping."""
+    return link.status
+
+
 def test_config_from_spec() -> None:
     assert CanConfig.from_spec("virtual").interface == "virtual"
     c = CanConfig.from_spec("socketcan:can0", node_id=3, bitrate=250_000)
@@ -77,7 +83,7 @@ def test_send_timeout_is_raised_counted_and_cleared() -> None:
     assert (link.stats.send_errors, link.stats.send_timeouts) == (2, 2)
     assert link.stats.consecutive_failures == 2 and link.last_error is e.value
     assert link.send_angle(report()) == 2  # counters went on: the receiver sees the gap
-    assert link.status is LinkStatus.OK and link.stats.consecutive_failures == 0
+    assert status_of(link) is LinkStatus.OK and link.stats.consecutive_failures == 0
     f = rx.recv(1.0)
     assert f is not None and wire.e2e_counter(f.data) == 2
     bus.shutdown()
@@ -102,7 +108,7 @@ def test_bus_off_is_detected_on_send_and_recovery_counted(report_state: bool) ->
     assert link.stats.fault_frames == 0
     bus.set_bus_off(False)
     link.send_angle(report())
-    assert link.status is LinkStatus.OK and link.stats.bus_off_recoveries == 1
+    assert status_of(link) is LinkStatus.OK and link.stats.bus_off_recoveries == 1
     bus.shutdown()
     rx.shutdown()
 

@@ -33,6 +33,7 @@ def test_dbc_is_shipped_and_parses() -> None:
     path = Path(wire.dbc_path())
     assert path.is_file() and path.name == "sonojoint.dbc"
     db = cantools.database.load_file(path)
+    assert isinstance(db, cantools.database.can.Database)  # a DBC is a CAN database
     ids = {m.name: m.frame_id for m in db.messages}
     assert ids == {
         wire.ANGLE: 0x181,
@@ -57,6 +58,7 @@ def test_node_shift_moves_ids_and_data_id() -> None:
     # the shipped file is not changed by a shifted copy, and a shifted copy writes a valid DBC
     assert wire.e2e_data_id(wire.load_database().get_message_by_name(wire.ANGLE)) == 0x181
     again = cantools.database.load_string(db.as_dbc_string(), database_format="dbc")
+    assert isinstance(again, cantools.database.can.Database)
     assert again.get_message_by_name(wire.ANGLE).frame_id == 0x185
     with pytest.raises(ValueError):
         wire.load_database(0)
