@@ -37,6 +37,12 @@ def heard_states(bus: can.BusABC, until: int) -> list[State]:
     return states
 
 
+def state_of(heartbeat: CalibrationHeartbeat) -> State:
+    """`heartbeat.state` read afresh: mypy keeps a property narrowed by an earlier `is` check
+    through the calls that change it, and would report the next check as non-overlapping."""
+    return heartbeat.state
+
+
 def test_the_node_says_calibrating_until_the_wizard_ends_then_ready_once() -> None:
     channel = "test-calibration-heartbeat"
     with can.Bus(interface="virtual", channel=channel) as exo_side:
@@ -53,7 +59,7 @@ def test_the_node_says_calibrating_until_the_wizard_ends_then_ready_once() -> No
         assert after and after[-1] is State.READY
         assert set(after[:-1]) <= {State.CALIBRATING}
         assert heard_states(exo_side, until=0) == []
-    assert heartbeat.state is State.READY
+    assert state_of(heartbeat) is State.READY
     assert heartbeat.error is None and heartbeat.send_errors == 0
     assert heartbeat.status.startswith(f"heartbeat READY on virtual:{channel}, node {NODE}")
     heartbeat.stop()  # idempotent

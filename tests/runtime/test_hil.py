@@ -26,10 +26,11 @@ import pytest
 
 from firmware_py.estimation.estimator import Estimator
 from firmware_py.estimation.model_file import load_model
+from firmware_py.estimation.tracking import TrackStep
 from firmware_py.runtime.loop import Iteration, LoopConfig, RuntimeLoop
 from firmware_py.runtime.registration import RegistrationError
 from hal.can_link import CanConfig, CanLink
-from hal.can_wire import ErrorCode, State
+from hal.can_wire import AngleReport, ErrorCode, State
 from sim_devices.can_faults import FaultyBus
 from sonojoint.runtime_sim import ExoHarness, SimProbe, sim_probe
 
@@ -133,13 +134,13 @@ def test_the_angle_leaves_before_the_frames_drift_control(rig_factory: Callable[
     events: list[tuple[str, int]] = []
     send, register = rig.link.send_angle, tracker.register
 
-    def logged_send(report: object) -> None:
+    def logged_send(report: AngleReport) -> int:
         events.append(("send", rig.loop.stats.frames))
-        send(report)  # type: ignore[arg-type]
+        return send(report)
 
     registered: list[int] = []
 
-    def logged_register() -> object:
+    def logged_register() -> TrackStep:
         step = register()
         events.append(("register", rig.loop.stats.frames))
         registered.append(step.registered)
@@ -176,12 +177,14 @@ def test_image_faults_degrade_within_3_frames_and_recover(
     its = rig.run({60: on, 100: off})
     k = first_index(its, lambda it: it.state is State.DEGRADED, 60)
     assert k - 60 <= 3
-    assert its[k].transition is not None and its[k].transition.fault_code is code
+    transition = its[k].transition
+    assert transition is not None and transition.fault_code is code
     assert (int(code), int(State.DEGRADED)) in faults_after(rig, its[k].t_s)
     assert not any(it.valid for it in its[61 : k + 1] if it.health.condition() is not None)
     # Recovery: M good frames after the fault ends (blank: re-registration may take longer).
     r = first_index(its, lambda it: it.state is State.RUNNING, k)
-    assert its[r].transition is not None and its[r].transition.fault_code is ErrorCode.NO_ERROR
+    transition = its[r].transition
+    assert transition is not None and transition.fault_code is ErrorCode.NO_ERROR
     assert (0, int(State.RUNNING)) in faults_after(rig, its[r].t_s)
     assert rig.exo.node.engaged  # the exoskeleton came back after the recovery
     assert_safe(rig)
@@ -218,8 +221,9 @@ def test_can_send_failure_degrades_then_recovers(rig_factory: Callable[..., Rig]
     its = rig.run({60: fail, 63: heal})
     k = first_index(its, lambda it: it.state is State.DEGRADED, 60)
     assert k - 60 <= 3
-    assert its[k].transition is not None
-    assert its[k].transition.fault_code is ErrorCode.CAN_OVERRUN
+    transition = its[k].transition
+    assert transition is not None
+    assert transition.fault_code is ErrorCode.CAN_OVERRUN
     # The fault frame could not go while the sends failed; it went once they worked again.
     assert (int(ErrorCode.CAN_OVERRUN), int(State.DEGRADED)) in faults_after(rig, 0.0)
     r = first_index(its, lambda it: it.state is State.RUNNING, k)
@@ -235,8 +239,9 @@ def test_bus_off_latches_fault_and_the_exoskeleton_goes_safe(
     its = rig.run({60: lambda: rig.bus.set_bus_off(True), 80: lambda: rig.bus.set_bus_off(False)})
     k = first_index(its, lambda it: it.state is State.FAULT, 60)
     assert k - 60 <= 3
-    assert its[k].transition is not None
-    assert its[k].transition.fault_code is ErrorCode.CAN_BUS_OFF_RECOVERED
+    transition = its[k].transition
+    assert transition is not None
+    assert transition.fault_code is ErrorCode.CAN_BUS_OFF_RECOVERED
     # The exoskeleton heard nothing during bus-off: its own timeout took it to the safe state.
     assert rig.exo.node.stats.safe_entries == 1
     assert not rig.exo.node.engaged
@@ -268,8 +273,9 @@ def test_exoskeleton_silent_degrades_within_the_heartbeat_timeout_and_recovers(
     # the end of an iteration, the state machine at the next) plus one of jitter after it.
     assert timeout_s - 0.1 <= its[k].t_s - its[60].t_s <= timeout_s + 2 * PERIOD
     assert k - 60 <= round(timeout_s / PERIOD) + 2
-    assert its[k].transition is not None
-    assert its[k].transition.fault_code is ErrorCode.HEARTBEAT_CONSUMER
+    transition = its[k].transition
+    assert transition is not None
+    assert transition.fault_code is ErrorCode.HEARTBEAT_CONSUMER
     assert its[k].health.exo_silent and its[k].frame is not None
     assert rig.link.stats.exo_heartbeat_timeouts == 1
     assert (int(ErrorCode.HEARTBEAT_CONSUMER), int(State.DEGRADED)) in faults_after(rig, its[k].t_s)
@@ -279,7 +285,8 @@ def test_exoskeleton_silent_degrades_within_the_heartbeat_timeout_and_recovers(
     r = first_index(its, lambda it: it.state is State.RUNNING, k)
     m = rig.loop.config.state.recovery_frames
     assert 151 + m <= r <= 151 + 2 + m
-    assert its[r].transition is not None and its[r].transition.fault_code is ErrorCode.NO_ERROR
+    transition = its[r].transition
+    assert transition is not None and transition.fault_code is ErrorCode.NO_ERROR
     assert (0, int(State.RUNNING)) in faults_after(rig, its[r].t_s)
     assert all(it.state is State.RUNNING for it in its[r:])
     assert rig.exo.node.engaged
@@ -315,7 +322,8 @@ def test_loop_watchdog_tells_the_exoskeleton_during_a_stall_and_recovers(
     # Then M good frames: back to RUNNING with the error reset.
     r = first_index(its, lambda it: it.state is State.RUNNING, 61)
     assert r - 61 <= rig.loop.config.state.recovery_frames + 1
-    assert its[r].transition is not None and its[r].transition.fault_code is ErrorCode.NO_ERROR
+    transition = its[r].transition
+    assert transition is not None and transition.fault_code is ErrorCode.NO_ERROR
     assert all(it.state is State.RUNNING for it in its[r:])
     assert_safe(rig)
 

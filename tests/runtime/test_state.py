@@ -17,6 +17,12 @@ from firmware_py.runtime.state import (
 from hal.can_wire import ErrorCode, ErrorRegister, State
 
 
+def state_of(sm: StateMachine) -> State:
+    """`sm.state` read afresh: mypy keeps an attribute narrowed by an earlier `is` check
+    through the calls that change it, and would report the next check as non-overlapping."""
+    return sm.state
+
+
 def running(**config: int) -> StateMachine:
     sm = StateMachine(StateConfig(**config))
     sm.boot_done()
@@ -114,7 +120,7 @@ def test_a_bad_frame_restarts_the_recovery_count() -> None:
     sm.update(GOOD)
     sm.update(GOOD)
     assert sm.state is State.DEGRADED
-    assert sm.update(GOOD) is not None and sm.state is State.RUNNING
+    assert sm.update(GOOD) is not None and state_of(sm) is State.RUNNING
 
 
 def test_timeouts_neither_heal_nor_count_as_bad() -> None:
@@ -125,7 +131,7 @@ def test_timeouts_neither_heal_nor_count_as_bad() -> None:
     assert sm.state is State.DEGRADED
     sm.update(GOOD)
     sm.update(GOOD)
-    assert sm.state is State.RUNNING
+    assert state_of(sm) is State.RUNNING
 
 
 def test_persistent_condition_escalates_to_fault() -> None:
@@ -151,7 +157,7 @@ def test_exo_silence_degrades_but_never_escalates_and_recovers() -> None:
     for _ in range(3):
         sm.update(Health(blank=True, exo_silent=True))
     assert sm.state is State.DEGRADED
-    assert sm.update(Health(blank=True)) is not None and sm.state is State.FAULT
+    assert sm.update(Health(blank=True)) is not None and state_of(sm) is State.FAULT
     sm = running(recovery_frames=3)
     sm.update(Health(exo_silent=True))
     assert [sm.update(GOOD) is None for _ in range(3)] == [True, True, False]
