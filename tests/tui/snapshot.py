@@ -10,13 +10,14 @@ from __future__ import annotations
 import difflib
 import os
 from pathlib import Path
+from typing import Any
 
 from textual.app import App
 
 SNAPSHOTS = Path(__file__).parent / "snapshots"
 
 
-def screen_text(app: App[object]) -> str:
+def screen_text(app: App[Any]) -> str:
     """The current screen as text. `_compositor` is Textual's own renderer of the screen (what
     `App.export_screenshot` prints); it has no public text export."""
     strips = app.screen._compositor.render_strips()

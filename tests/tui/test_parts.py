@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from rich.segment import Segment
 
 from hal.calibration import GoniometerCalibration
 from hal.errors import InputError
@@ -109,5 +110,7 @@ def test_image_is_fitted_at_its_aspect_ratio(bmode: np.ndarray) -> None:
     small = downsample(bmode, (60, 20))
     assert small.shape == (2 * cells[1], cells[0])
     assert abs(float(small.mean()) - float(bmode.mean())) < 2.0  # area average keeps the level
-    segments = list(HalfBlockImage(small).__rich_console__(None, None))  # type: ignore[arg-type]
+    rendered = list(HalfBlockImage(small).__rich_console__(None, None))  # type: ignore[arg-type]
+    segments = [s for s in rendered if isinstance(s, Segment)]
+    assert segments == rendered  # an image renders to segments only
     assert sum(s.text == "\n" for s in segments) == cells[1]

@@ -104,7 +104,13 @@ async def test_whole_wizard_to_a_saved_model_that_streams(tmp_path: Path) -> Non
         # 1. Devices: the simulated devices, said so on screen, streaming (counters move), and
         # the node on the bus saying CALIBRATING.
         await wait_for(pilot, lambda: app.state.rig is not None, "the devices")
-        await wait_for(pilot, lambda: app.state.rig.probe.health.samples > 5, "probe frames")
+
+        def probe_frames() -> int:
+            rig = app.state.rig
+            assert rig is not None
+            return rig.probe.health.samples
+
+        await wait_for(pilot, lambda: probe_frames() > 5, "probe frames")
         await wait_for(pilot, lambda: "CAN: heartbeat CALIBRATING" in screen_text(app),
                        "the calibration heartbeat")  # fmt: skip
         text = screen_text(app)
