@@ -73,7 +73,7 @@ CONFIGS: dict[str, dict[str, Any]] = {
 
 def _configs(points: int = POINTS, tracker: Tracker = None) -> dict[str, EstimatorConfig]:
     """CONFIGS, every tracker with the `tracker` field changes (the --tracker option)."""
-    changes_all = {"max_corners": points} | (tracker or {})
+    changes_all: dict[str, Any] = {"max_corners": points} | (tracker or {})
     default, long_session = TrackerConfig(**changes_all), TrackerConfig.long_session(**changes_all)
     configs = {}
     for name, changes in CONFIGS.items():

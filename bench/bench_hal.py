@@ -53,7 +53,7 @@ def bench_usb(height: int = 512, width: int = 512) -> dict[str, float]:
         "crc32c": lambda: crc32c.crc32c(payload),
         "crc32_zlib": lambda: zlib.crc32(payload),
         "adler32": lambda: zlib.adler32(payload),
-        "crc32_every_8th_row": lambda: zlib.crc32(np.ascontiguousarray(rows[::8])),
+        "crc32_every_8th_row": lambda: zlib.crc32(np.ascontiguousarray(rows[::8]).data),
     }
 
     t_copy = _best(bare_copy, 300)

@@ -40,7 +40,7 @@ from hal.types import Frame, GreyImage
 from hal.video_source import EndOfStreamError
 from sonojoint.simulation import simulated_session
 
-LK = {"winSize": (21, 21), "maxLevel": 3}
+LK: dict[str, Any] = {"winSize": (21, 21), "maxLevel": 3}
 FS = 63.0
 ONE_HOUR = 226_800
 
@@ -201,7 +201,10 @@ def run(frames: int = 20_000) -> dict[str, Any]:
 
 def report(r: dict[str, Any]) -> None:
     lat, mem, eff = r["latency"], r["memory"], r["effective_latency_ms"]
-    ok = lambda b: "MET" if b else "MISSED"  # noqa: E731
+
+    def ok(met: bool) -> str:
+        return "MET" if met else "MISSED"
+
     print(f"\nRuntime loop (bench_runtime), {lat['size']} px, {lat['points']} points")
     print(
         f"  latency (frame to angle frame sent) p50 {lat['latency_p50_ms']:.2f} ms, p99 "

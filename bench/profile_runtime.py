@@ -64,6 +64,11 @@ def _time_calls(
     setattr(owner, method, timed)
 
 
+def _constant(name: str) -> Callable[[dict[str, Any]], str]:
+    """A `key` for `_time_calls` that files every call under `name`."""
+    return lambda kw: name
+
+
 # What `rest` is made of: the calls of one step outside the two LK passes, by name.
 REST_PARTS = {
     "keyframe_search": ("tracker.keyframes", "nearest_by_points"),
@@ -89,7 +94,7 @@ def profile(size: int = 512, corners: int = 1000, frames: int | None = None) -> 
         "tracker.keyframes": tracker.keyframes, "images": loop.images, "link": link, "sm": loop.sm
     }  # fmt: skip
     for part, (owner, method) in REST_PARTS.items():
-        _time_calls(owners[owner], method, log, lambda kw, part=part: part)
+        _time_calls(owners[owner], method, log, _constant(part))
     rows: dict[str, list[float]] = {}
 
     def put(name: str, seconds: float) -> None:
