@@ -9,9 +9,12 @@ apart from printing; the CLI itself is timed once too.
 
 In the same run and interleaved with it, per repeat: decoding alone, and decoding plus one bare
 LK pass per frame (the cost floor of any LK pipeline), so the figure can be read against the
-machine's state. The ridge fit inside `stream` is timed in place (a wrapper around the
-`fit_ridge` the calibrator calls) and given as a share of the run; the same matrix is then fitted
-with ``lam="auto"`` for its share too (bench_ridge compares the fits themselves).
+machine's state. Then, still in each repeat, the floor and the stream again with OpenCV on one
+thread, for their CPU work: cores over the work a frame is the rate that no schedule on this
+machine could beat (the work bound). The ridge fit inside `stream` is timed in place (a
+wrapper around the `fit_ridge` the calibrator calls) and given as a share of the run; the same
+matrix is then fitted with ``lam="auto"`` for its share too (bench_ridge compares the fits
+themselves).
 
 Run: ``python -m bench.bench_evaluate [--repeats N]``. Target: >= 150 frames/s on 2 cores.
 """
@@ -99,38 +102,51 @@ def decode_only(clips: Sequence[Clip]) -> int:
 
 
 def decode_bare_lk(clips: Sequence[Clip]) -> int:
-    """Decode and one bare LK pass frame to frame (points from the first frame, carried on)."""
+    """Decode and one bare LK pass frame to frame (points from the first frame, carried on;
+    a point LK loses is dropped, as the tracker leaves its lost points out of LK)."""
     n, previous = 0, None
     points: Any = None
     moved: Any
+    status: Any
     for clip in clips:
         for frame in clip.frames():
             if previous is None:
                 points = detect_corners(frame, TrackerConfig())
             else:
-                moved, _, _ = cv2.calcOpticalFlowPyrLK(previous, frame, points, None, **LK_PARAMS)
-                points = np.asarray(moved, dtype=np.float32)
+                moved, status, _ = cv2.calcOpticalFlowPyrLK(
+                    previous, frame, points, None, **LK_PARAMS
+                )
+                points = np.asarray(moved, dtype=np.float32)[status.ravel() == 1]
             previous = frame
             n += 1
     return n
 
 
-def work_bound(clips: Sequence[Clip], n_frames: int) -> dict[str, float]:
-    """Frames/s that no schedule on this machine's cores could beat, from the CPU work of one
-    run with OpenCV on one thread (no pool spinning: CPU time is then work; the read-ahead
-    decoder's thread counts too): cores / (CPU seconds per frame)."""
-    cores = os.cpu_count() or 1
+def cpu_seconds_one_thread(clips: Sequence[Clip]) -> dict[str, float]:
+    """CPU seconds of decode + bare LK and of the stream, with OpenCV on one thread: no pool
+    spinning, so CPU time is their work (the read-ahead decoder's thread counts too)."""
+    jobs: dict[str, Callable[[], object]] = {
+        "decode_bare_lk": lambda: decode_bare_lk(clips),
+        "stream": lambda: stream(clips, 1, EstimatorConfig()),
+    }
     out: dict[str, float] = {}
     with one_opencv_thread():
-        for name, job in (
-            ("decode_bare_lk", lambda: decode_bare_lk(clips)),
-            ("stream", lambda: stream(clips, 1, EstimatorConfig())),
-        ):
+        for name, job in jobs.items():
             c0 = time.process_time()
             job()
-            work_s = time.process_time() - c0
-            out[f"{name}_work_ms_per_frame"] = work_s / n_frames * 1e3
-            out[f"{name}_bound_frames_per_s"] = cores * n_frames / work_s
+            out[name] = time.process_time() - c0
+    return out
+
+
+def work_bound(work_s: dict[str, list[float]], n_frames: int) -> dict[str, float]:
+    """Frames/s that no schedule on this machine's cores could beat: cores / (median CPU
+    seconds a frame of the one-thread runs)."""
+    cores = os.cpu_count() or 1
+    out: dict[str, float] = {}
+    for name, seconds in work_s.items():
+        per_run = float(np.median(seconds))
+        out[f"{name}_work_ms_per_frame"] = per_run / n_frames * 1e3
+        out[f"{name}_bound_frames_per_s"] = cores * n_frames / per_run
     return out
 
 
@@ -160,6 +176,7 @@ def run(repeats: int = 3) -> dict[str, Any]:
         results: dict[str, list[float]] = {"decode": [], "decode_bare_lk": [], "stream": []}
         fits: list[tuple[float, Any, Any]] = []
         rmse: list[float] = []
+        work_s: dict[str, list[float]] = {"decode_bare_lk": [], "stream": []}
         jobs: dict[str, Callable[[], object]] = {
             "decode": lambda: decode_only(clips),
             "decode_bare_lk": lambda: decode_bare_lk(clips),
@@ -174,12 +191,14 @@ def run(repeats: int = 3) -> dict[str, Any]:
                 result, _ = stream(clips, 1, EstimatorConfig())
             results["stream"].append(time.perf_counter() - t0)
             rmse.append(result.rmse_deg)
+            for name, seconds in cpu_seconds_one_thread(clips).items():
+                work_s[name].append(seconds)
             note(
                 f"  repeat {repeat + 1}/{repeats}: stream {n_frames / results['stream'][-1]:.0f} "
                 f"frames/s, decode {n_frames / results['decode'][-1]:.0f}, decode + bare LK "
                 f"{n_frames / results['decode_bare_lk'][-1]:.0f}"
             )
-        work = work_bound(clips, n_frames)
+        work = work_bound(work_s, n_frames)
         cli_fps = time_cli(paths, n_frames)
         codec = paths[0].suffix
     fit_s = float(np.median([f[0] for f in fits]))
@@ -255,7 +274,9 @@ def report(result: dict[str, Any]) -> None:
         f"{w['stream_work_ms_per_frame']:.2f} ms of CPU a frame, decode + bare LK "
         f"{w['decode_bare_lk_work_ms_per_frame']:.2f}; on {machine()['cpus']} cores no schedule "
         f"could beat {w['stream_bound_frames_per_s']:.0f} frames/s for the stream "
-        f"({w['decode_bare_lk_bound_frames_per_s']:.0f} for decode + bare LK)"
+        f"({w['decode_bare_lk_bound_frames_per_s']:.0f} for decode + bare LK); measured, the "
+        f"stream reached {fps['stream'] / w['stream_bound_frames_per_s']:.0%} of its bound, "
+        f"decode + bare LK {fps['decode_bare_lk'] / w['decode_bare_lk_bound_frames_per_s']:.0%}"
     )
     mb, ma = result["machine_before"], result["machine_after"]
     print(

@@ -20,6 +20,11 @@ two cuts bench/profile_runtime weighs: (e) registration at pyramid level 0 (regi
 variant's LK calls are also timed from inside (a thin wrapper, ~1 us a call) to split the step
 into frame-to-frame LK, forward-backward LK, registration LK and the rest (Python, predict).
 
+Work bound. The default step once more, in alternating blocks of frames with OpenCV on one
+thread (its CPU work, and the bare pass's) and on all threads (the bare pass's time): the ratio
+to the bare pass that no schedule of this step on this machine's cores could beat
+(`work_bound`).
+
 Accuracy. The stream protocol (`stream`, calibrate then causal estimation) for each variant on
 the real splits: passive (calibrate push_01, test push_02) and isokinetic 030/120/210/500 run 01
 (calibrate push_01+02, test push_03+04), on the ROI's own 720x574 frames, which is what
@@ -362,44 +367,68 @@ def time_steps(
 
 
 @contextlib.contextmanager
-def one_opencv_thread() -> Iterator[None]:
-    """OpenCV on one thread for the block: its CPU time is then its work, without the spinning
-    and imbalance of a thread pool."""
+def opencv_threads(n: int) -> Iterator[None]:
+    """OpenCV on `n` threads for the block. On one thread its CPU time is its work, without
+    the spinning and imbalance of a thread pool."""
     threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
+    cv2.setNumThreads(n)
     try:
         yield
     finally:
         cv2.setNumThreads(threads)
 
 
+def one_opencv_thread() -> contextlib.AbstractContextManager[None]:
+    return opencv_threads(1)
+
+
+WORK_BLOCK = 20  # frames per block of one thread or all threads in `work_bound`
+
+
 def work_bound(
     calibrated: Estimator, test: ArrayRecording, start_frame: npt.NDArray[np.uint8]
 ) -> dict[str, float]:
-    """CPU work per frame of the bare pass and of the step, OpenCV on one thread (medians, ms).
+    """How close to the bare pass any schedule of the step could come on this machine's cores.
 
-    No schedule can finish a step on this machine in less than its work divided by the cores,
-    so `step_work_ms / cores` against the bare pass's own time on all threads (`time_steps`)
-    bounds from below the ratio any parallel version of this step could reach."""
+    In alternating blocks of WORK_BLOCK frames (so that the machine's state hits both alike;
+    the first frame of a block, which pays for resizing OpenCV's thread pool, is left out):
+    with OpenCV on one thread, the CPU work of the bare pass and of the step; with OpenCV on
+    all threads, the bare pass's time, so its speedup `s` = work / time on this machine. No
+    schedule finishes a step in less than its work over the cores, so the step's ratio to the
+    bare pass can be no lower than `work_ratio * s / cores`: with the bare pass perfectly
+    parallel (`s` = cores) that is the work ratio itself."""
+    cores = os.cpu_count() or 1
     estimator = copy.deepcopy(calibrated)
-    bare: list[float] = []
-    step: list[float] = []
+    bare_work: list[float] = []
+    step_work: list[float] = []
+    bare_time: list[float] = []
     previous = start_frame
-    with one_opencv_thread():
-        for frame, t in zip(test.images, test.t_s, strict=True):
-            points = estimator.tracker.points[estimator.tracker.healthy]
-            c0 = time.process_time()
+    for i, (frame, t) in enumerate(zip(test.images, test.t_s, strict=True)):
+        one_thread = (i // WORK_BLOCK) % 2 == 0
+        counted = i % WORK_BLOCK != 0
+        points = estimator.tracker.points[estimator.tracker.healthy]
+        with opencv_threads(1 if one_thread else cores):
+            c0, t0 = time.process_time(), time.perf_counter()
             cv2.calcOpticalFlowPyrLK(previous, frame, points, None, **LK_PARAMS)
-            c1 = time.process_time()
+            c1, t1 = time.process_time(), time.perf_counter()
             estimator.step(frame, float(t))
             c2 = time.process_time()
-            bare.append(c1 - c0)
-            step.append(c2 - c1)
-            previous = frame
+        if counted and one_thread:
+            bare_work.append(c1 - c0)
+            step_work.append(c2 - c1)
+        elif counted:
+            bare_time.append(t1 - t0)
+        previous = frame
+    work_ratio = float(np.median(step_work) / np.median(bare_work))
+    speedup = float(np.median(bare_work) / np.median(bare_time))
     return {
-        "bare_work_ms": float(np.median(bare)) * 1e3,
-        "step_work_ms": float(np.median(step)) * 1e3,
-        "cores": float(os.cpu_count() or 1),
+        "bare_work_ms": float(np.median(bare_work)) * 1e3,
+        "step_work_ms": float(np.median(step_work)) * 1e3,
+        "bare_all_threads_ms": float(np.median(bare_time)) * 1e3,
+        "cores": float(cores),
+        "work_ratio": work_ratio,
+        "bare_speedup": speedup,
+        "bound_ratio": work_ratio * speedup / cores,
     }
 
 
@@ -469,10 +498,6 @@ def run(
     timing = time_steps(calibrated, test, calib.images[-1], repeats)
     note("bench_pipeline: the default step's work, OpenCV on one thread")
     work = work_bound(calibrated["b_default"], test, calib.images[-1])
-    bare_wall_ms = timing["median"][BASELINE]["median_ms"]
-    work["bound_ratio"] = work["step_work_ms"] / work["cores"] / bare_wall_ms
-    work["work_ratio"] = work["step_work_ms"] / work["bare_work_ms"]
-    work["bare_speedup"] = work["bare_work_ms"] / bare_wall_ms  # of the bare pass on all threads
     note("bench_pipeline: stream accuracy")
     acc = accuracy(splits, accuracy_size)
     med = timing["median"]
@@ -570,12 +595,11 @@ def report(result: dict[str, Any]) -> None:
     )
     w = result["work"]
     print(
-        f"work bound (default, OpenCV on one thread): the step is {w['step_work_ms']:.2f} ms of "
-        f"CPU a frame, the bare pass {w['bare_work_ms']:.2f}; on {w['cores']:.0f} cores no "
-        f"schedule of this step could take under {w['step_work_ms'] / w['cores']:.2f} ms, "
-        f"{w['bound_ratio']:.2f}x the bare pass on all threads ({base['median_ms']:.2f} ms, "
-        f"{w['bare_speedup']:.2f}x faster than on one); step work / bare work "
-        f"{w['work_ratio']:.2f}x"
+        f"work bound (default): with OpenCV on one thread the step is {w['step_work_ms']:.2f} ms"
+        f" of CPU a frame, the bare pass {w['bare_work_ms']:.2f} ({w['work_ratio']:.2f}x); the "
+        f"bare pass on {w['cores']:.0f} threads {w['bare_all_threads_ms']:.2f} ms "
+        f"({w['bare_speedup']:.2f}x faster): no schedule of this step on {w['cores']:.0f} cores "
+        f"could come under {w['bound_ratio']:.2f}x it"
     )
     mb, ma = result["machine_before"], result["machine_after"]
     print(
