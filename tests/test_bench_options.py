@@ -1,16 +1,17 @@
 """The benches' command lines: `--tracker JSON` (checked field names, applied to every tracker),
-and `--help` on the benches without options."""
+and `--help` on the benches without options; the work bound's thread switch."""
 
 from __future__ import annotations
 
 import argparse
 from types import ModuleType
 
+import cv2
 import pytest
 
 from bench import bench_can, bench_filters, bench_hal
 from bench.bench_drift import _configs
-from bench.bench_pipeline import tracker_changes
+from bench.bench_pipeline import opencv_threads, tracker_changes
 from firmware_py.estimation.tracking import TrackerConfig
 
 
@@ -68,3 +69,14 @@ def test_the_more_splits_swap_calibration_and_test_or_add_run_02() -> None:
     run_02 = MORE_SPLITS[5]
     assert run_02.calibrate == ("p6_isokinetic500_02_push_01", "p6_isokinetic500_02_push_02")
     assert MORE_SPLITS[6].test == run_02.calibrate
+
+
+def test_the_work_bound_gives_opencv_its_threads_back_even_on_error() -> None:
+    """The work bound runs OpenCV on one thread; every timing after it needs all of them."""
+    before = cv2.getNumThreads()
+    with opencv_threads(1):
+        assert cv2.getNumThreads() == 1
+    assert cv2.getNumThreads() == before
+    with pytest.raises(RuntimeError, match="mid-block"), opencv_threads(1):
+        raise RuntimeError("mid-block")
+    assert cv2.getNumThreads() == before
