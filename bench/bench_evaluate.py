@@ -49,7 +49,7 @@ from .bench_pipeline import (
     load_clip,
     machine,
     note,
-    one_opencv_thread,
+    opencv_threads,
     table,
 )
 
@@ -130,7 +130,7 @@ def cpu_seconds_one_thread(clips: Sequence[Clip]) -> dict[str, float]:
         "stream": lambda: stream(clips, 1, EstimatorConfig()),
     }
     out: dict[str, float] = {}
-    with one_opencv_thread():
+    with opencv_threads(1):
         for name, job in jobs.items():
             c0 = time.process_time()
             job()

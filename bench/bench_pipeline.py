@@ -378,10 +378,6 @@ def opencv_threads(n: int) -> Iterator[None]:
         cv2.setNumThreads(threads)
 
 
-def one_opencv_thread() -> contextlib.AbstractContextManager[None]:
-    return opencv_threads(1)
-
-
 WORK_BLOCK = 20  # frames per block of one thread or all threads in `work_bound`
 
 
@@ -403,22 +399,26 @@ def work_bound(
     step_work: list[float] = []
     bare_time: list[float] = []
     previous = start_frame
-    for i, (frame, t) in enumerate(zip(test.images, test.t_s, strict=True)):
-        one_thread = (i // WORK_BLOCK) % 2 == 0
-        counted = i % WORK_BLOCK != 0
-        points = estimator.tracker.points[estimator.tracker.healthy]
-        with opencv_threads(1 if one_thread else cores):
+    with opencv_threads(cores):  # and the caller's thread count back at the end
+        for i, (frame, t) in enumerate(zip(test.images, test.t_s, strict=True)):
+            one_thread = (i // WORK_BLOCK) % 2 == 0
+            first_of_block = i % WORK_BLOCK == 0
+            if first_of_block:
+                cv2.setNumThreads(1 if one_thread else cores)
+            points = estimator.tracker.points[estimator.tracker.healthy]
             c0, t0 = time.process_time(), time.perf_counter()
             cv2.calcOpticalFlowPyrLK(previous, frame, points, None, **LK_PARAMS)
             c1, t1 = time.process_time(), time.perf_counter()
             estimator.step(frame, float(t))
             c2 = time.process_time()
-        if counted and one_thread:
-            bare_work.append(c1 - c0)
-            step_work.append(c2 - c1)
-        elif counted:
-            bare_time.append(t1 - t0)
-        previous = frame
+            if first_of_block:  # it paid for resizing OpenCV's pool: not counted
+                pass
+            elif one_thread:
+                bare_work.append(c1 - c0)
+                step_work.append(c2 - c1)
+            else:
+                bare_time.append(t1 - t0)
+            previous = frame
     work_ratio = float(np.median(step_work) / np.median(bare_work))
     speedup = float(np.median(bare_work) / np.median(bare_time))
     return {
