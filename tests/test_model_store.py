@@ -214,8 +214,11 @@ def test_a_newer_format_version_is_refused(model: SavedModel, tmp_path: Path) ->
 
 def test_unknown_references_and_an_empty_store(model: SavedModel, tmp_path: Path) -> None:
     models = store(tmp_path)
-    with pytest.raises(ModelStoreError, match="has no models"):
+    with pytest.raises(ModelStoreError, match=r"no model 'anything': the model store at .* has no"):
         models.load("anything")
+    for path in ("/no/such/model", "./model", "~/model"):  # a path is never taken for an id
+        with pytest.raises(ModelStoreError, match=f"^{path}: no such model file$"):
+            models.load(path)
     assert models.list() == []
     first = models.save(model, metadata())
     second = models.save(model, metadata())

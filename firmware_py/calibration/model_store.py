@@ -329,12 +329,14 @@ class ModelStore:
         as_path = Path(text).expanduser()
         if as_path.is_file():
             return as_path
-        if text.endswith((SUFFIX, ".npz")):  # a file name, never an id
+        # A file name or a path, never an id (ids and participant ids never start with / . ~).
+        if text.endswith((SUFFIX, ".npz")) or text.startswith(("/", ".", "~")):
             raise ModelStoreError(f"{text}: no such model file")
         entries = self.list()
         if not entries:
             raise ModelStoreError(
-                f"the model store at {self.root} has no models (sonojoint train saves one there)"
+                f"no model {text!r}: the model store at {self.root} has no models "
+                "(sonojoint train saves one there)"
             )
         participant, _, rest = text.partition("/")
         if rest == "latest":

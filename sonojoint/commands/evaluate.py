@@ -16,6 +16,7 @@ from firmware_py.estimation.tracking import TrackerConfig
 from hal.errors import InputError
 from hal.video import Roi, open_clip
 
+from ..outputs import check_output_file, check_output_folder
 from ..progress import ProgressBar
 from ..report import result_table, write_figures, write_json
 
@@ -148,6 +149,11 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(
             f"--calibrate {args.calibrate}: need 1 <= N < the number of clips ({len(args.clips)})"
         )
+    for option, path in (("--json", args.json), ("--save-model", args.save_model)):
+        if path is not None:
+            check_output_file(path, option)
+    if args.report is not None:
+        check_output_folder(args.report, "--report")
     clips = [open_clip(path, args.roi) for path in args.clips]
     kind = args.filter or ("zerophase" if args.within_trial else "none")
     if args.calibrate is not None and kind == "zerophase":

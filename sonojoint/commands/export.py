@@ -13,6 +13,8 @@ import numpy as np
 from firmware_py.calibration.session_file import TrialRecording, open_session
 from hal.errors import InputError
 
+from ..outputs import check_output_folder
+
 HELP = """\
 Writes each complete trial of the session folder SESSION (made by `sonojoint record`) as
 OUTDIR/<name>.mkv, lossless FFV1 grey frames, with OUTDIR/<name>.csv: one row per frame,
@@ -91,10 +93,8 @@ def run(args: argparse.Namespace) -> int:
             f"{args.session}: no complete trial to export"
             + (" (use --all for the others)" if session.trials else "")
         )
-    try:
-        args.outdir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise InputError(f"{args.outdir}: cannot create ({err.strerror})") from err
+    check_output_folder(args.outdir, "OUTDIR")
+    args.outdir.mkdir(parents=True, exist_ok=True)
     session_start_s = min(t.start_host_s for t in session.trials)
     for trial in trials:
         video = export_trial(trial, args.outdir, session_start_s)

@@ -32,6 +32,8 @@ from hal.errors import InputError
 from hal.types import Frame
 from hal.video import Roi
 
+from ..outputs import check_output_file
+
 if TYPE_CHECKING:
     from sim_devices.participant import ParticipantConfig
 
@@ -190,6 +192,8 @@ def _stop_on_signals(loop: RuntimeLoop) -> Iterator[None]:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.json is not None:
+        check_output_file(args.json, "--json")
     # A path or a store id; the checksum and format version are verified on load.
     model = ModelStore(getattr(args, "store", None)).load(args.model)
     estimator = model.to_estimator()
@@ -237,6 +241,7 @@ def run(args: argparse.Namespace) -> int:
             f"RMSE vs truth {e['rmse_deg']:.2f} deg over {e['n_compared']} frames"
         )
     if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(_plain(summary), indent=2, allow_nan=False) + "\n")
         print(f"wrote {args.json}")
     return 0

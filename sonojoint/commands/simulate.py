@@ -11,6 +11,7 @@ import cv2
 
 from hal.errors import InputError
 
+from ..outputs import check_output_folder
 from ..progress import ProgressBar
 from ..simulation import simulated_session
 
@@ -36,6 +37,7 @@ def add_parser(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.trials < 1 or args.cycles < 1 or args.size < 64:
         raise InputError("--trials and --cycles must be >= 1, --size >= 64")
+    check_output_folder(args.outdir, "OUTDIR")
     args.outdir.mkdir(parents=True, exist_ok=True)
     session = simulated_session(args.trials, args.seed, args.cycles, args.size)
     total = sum(r.n_frames for r in session)

@@ -24,6 +24,7 @@ from firmware_py.estimation.model_file import save_model
 from firmware_py.estimation.tracking import TrackerConfig
 from hal.errors import InputError
 
+from ..outputs import check_output_file, check_output_folder
 from ..progress import ProgressBar
 from ..report import plain_json, result_table
 from .evaluate import add_feature_arguments, estimator_config, feature_options, parse_lambda
@@ -127,6 +128,11 @@ def trial_table(report: TrainingReport) -> str:
 def run(args: argparse.Namespace) -> int:
     if args.out is not None and args.out.exists():
         raise InputError(f"--out {args.out}: the file exists (models are never overwritten)")
+    for option, path in (("--out", args.out), ("--json", args.json)):
+        if path is not None:
+            check_output_file(path, option)
+    if args.out is None:
+        check_output_folder(args.store or default_store_root(), "the model store")
     sessions = [open_session(path) for path in args.sessions]
     trials, skipped = usable_trials(sessions)
     metadata = model_metadata(sessions, trials)

@@ -1,0 +1,48 @@
+"""Output paths from the command line, checked before the work that fills them.
+
+A run can take minutes. It must not end in a traceback, or lose its result, because `--json`
+points into a folder that cannot be made: a command checks its outputs first, and a bad one
+ends in one line and exit code 2 before any work is done. The checks create nothing (a run
+refused later, for bad input or a refused model, leaves no empty folders behind); the writers
+make the folders when they write.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+from hal.errors import InputError
+
+
+def check_output_folder(path: Path, what: str) -> Path:
+    """`path` is a writable folder, or one that can be made; else one line says why not."""
+    problem = _folder_problem(path)
+    if problem is not None:
+        raise InputError(f"{what} {path}: {problem}")
+    return path
+
+
+def check_output_file(path: Path, what: str) -> Path:
+    """A file can be written at `path` (its folder made if need be); else one line says why."""
+    if path.is_dir():
+        raise InputError(f"{what} {path}: is a folder, not a file")
+    problem = _folder_problem(path.parent)
+    if problem is not None:
+        raise InputError(f"{what} {path}: its folder {path.parent} {problem}")
+    return path
+
+
+def _folder_problem(path: Path) -> str | None:
+    path = path.absolute()
+    existing = next(p for p in (path, *path.parents) if p.exists())
+    if not existing.is_dir():
+        return "exists and is not a folder" if existing == path else f"is below the file {existing}"
+    try:  # the one sure test: permission bits miss read-only and special file systems
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as err:
+        if existing == path:
+            return f"is not writable ({err.strerror})"
+        return f"cannot be made in {existing} ({err.strerror})"
+    return None
