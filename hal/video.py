@@ -47,9 +47,9 @@ class Roi:
         try:
             x, y, w, h = (int(p) for p in parts)
         except ValueError:
-            raise InputError(f"--roi must be X,Y,W,H in whole pixels, got {text!r}") from None
+            raise InputError(f"expected X,Y,W,H in whole pixels, got {text!r}") from None
         if x < 0 or y < 0 or w <= 0 or h <= 0:
-            raise InputError(f"--roi {text!r}: x and y must be >= 0, width and height > 0")
+            raise InputError(f"{text!r}: X and Y must be >= 0, W and H > 0")
         return cls(x, y, w, h)
 
     def check_inside(self, width: int, height: int, what: str) -> None:

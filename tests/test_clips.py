@@ -102,5 +102,5 @@ def test_roi_outside_the_frame(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("text", ["1,2,3", "a,b,c,d", "0,0,0,5", "-1,0,5,5"])
 def test_bad_roi_text(text: str) -> None:
-    with pytest.raises(InputError, match="roi"):
+    with pytest.raises(InputError, match=r"X,Y,W,H|W and H > 0"):
         Roi.parse(text)

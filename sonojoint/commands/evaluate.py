@@ -105,6 +105,14 @@ def parse_lambda(text: str) -> float | Literal["auto"]:
     return value
 
 
+def parse_roi(text: str) -> Roi:
+    """`--roi` for argparse: a bad rectangle is a usage error like any other bad option."""
+    try:
+        return Roi.parse(text)
+    except InputError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def add_parser(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "evaluate",
@@ -118,7 +126,7 @@ def add_parser(subparsers: Any) -> None:
         "--calibrate", type=int, metavar="N", help="stream protocol: N clips calibrate"
     )
     mode.add_argument("--within-trial", action="store_true", help="the paper's per-trial protocol")
-    p.add_argument("--roi", type=Roi.parse, help="crop X,Y,W,H (the B-mode region of a capture)")
+    p.add_argument("--roi", type=parse_roi, help="crop X,Y,W,H (the B-mode region of a capture)")
     p.add_argument(
         "--lam",
         type=parse_lambda,

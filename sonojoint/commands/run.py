@@ -30,9 +30,9 @@ from hal.can_link import CanConfig, CanLink
 from hal.device import ProbeSource
 from hal.errors import InputError
 from hal.types import Frame
-from hal.video import Roi
 
 from ..outputs import check_output_file
+from .evaluate import parse_roi
 
 if TYPE_CHECKING:
     from sim_devices.participant import ParticipantConfig
@@ -94,7 +94,7 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--exo-node", type=int, default=16, help="the exoskeleton's node ID (16)")
     p.add_argument("--seconds", type=float, help="stop after this long (default: until SIGTERM)")
     p.add_argument("--json", type=Path, metavar="FILE", help="write run statistics as JSON")
-    p.add_argument("--roi", type=Roi.parse, help="video: crop X,Y,W,H, as in evaluate")
+    p.add_argument("--roi", type=parse_roi, help="video: crop X,Y,W,H, as in evaluate")
     p.add_argument("--realtime", action="store_true", help="sim/video: pace at the frame rate")
     p.add_argument("--vid", type=lambda s: int(s, 16), help="usb: bridge vendor id (hex)")
     p.add_argument("--pid", type=lambda s: int(s, 16), help="usb: bridge product id (hex)")
