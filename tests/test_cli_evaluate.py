@@ -167,17 +167,3 @@ def test_the_feature_scale_and_its_lambda_reach_the_saved_model_and_the_report(
     # An explicit --lam wins over the scale's own lambda.
     assert main([*argv, "--no-common-scale", "--lam", "3", "--json", str(report_path)]) == 0
     assert json.loads(report_path.read_text())["lambda"] == 3.0
-
-
-@pytest.mark.parametrize("command", ["evaluate", "run"])
-@pytest.mark.parametrize("text", ["1,2,3", "a,b,c,d", "0,0,0,5"])
-def test_a_bad_roi_is_a_usage_error(
-    command: str, text: str, capsys: pytest.CaptureFixture[str]
-) -> None:
-    argv = ["x.mp4", "y.mp4", "--calibrate", "1"] if command == "evaluate" else ["--model", "m"]
-    with pytest.raises(SystemExit) as exit_info:
-        main([command, *argv, "--roi", text])
-    assert exit_info.value.code == 2
-    err = capsys.readouterr().err
-    assert "Traceback" not in err
-    assert err.strip().splitlines()[-1].startswith(f"sonojoint {command}: error: argument --roi: ")

@@ -18,7 +18,7 @@ from typing import Any
 from firmware_py.estimation.estimator import COMMON_SCALE_LAMBDA
 from hal.errors import InputError
 
-from .evaluate import parse_lambda
+from ..arguments import add_usb_id_arguments, parse_lambda
 
 
 def add_parser(subparsers: Any) -> None:
@@ -70,8 +70,7 @@ def add_parser(subparsers: Any) -> None:
         help="countdown before each trial, s (3)",
     )
     p.add_argument("--seed", type=int, default=0, help="target amplitudes; simulated participant")
-    p.add_argument("--vid", type=lambda s: int(s, 16), help="probe bridge USB vendor id (hex)")
-    p.add_argument("--pid", type=lambda s: int(s, 16), help="probe bridge USB product id (hex)")
+    add_usb_id_arguments(p)
     p.add_argument("--port", help="goniometer adapter serial port (e.g. /dev/ttyUSB0)")
     p.add_argument(
         "--gonio-calibration",

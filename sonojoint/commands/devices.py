@@ -8,16 +8,15 @@ from typing import Any
 from hal import discovery, usb_wire
 from hal.errors import DeviceError
 
+from ..arguments import add_usb_id_arguments
+
 
 def add_parser(subparsers: Any) -> None:
     parser = subparsers.add_parser(
         "devices", help="list probes, goniometers, serial ports and CAN interfaces"
     )
     parser.add_argument("--sim", action="store_true", help="include the simulated devices")
-    parser.add_argument("--vid", type=lambda s: int(s, 16), help="probe bridge USB vendor id (hex)")
-    parser.add_argument(
-        "--pid", type=lambda s: int(s, 16), help="probe bridge USB product id (hex)"
-    )
+    add_usb_id_arguments(parser)
     parser.set_defaults(run=run)
 
 

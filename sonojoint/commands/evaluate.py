@@ -14,8 +14,9 @@ from firmware_py.estimation.model_file import SavedModel, save_model
 from firmware_py.estimation.protocols import ProtocolResult, frame_rate_hz, stream, within_trial
 from firmware_py.estimation.tracking import TrackerConfig
 from hal.errors import InputError
-from hal.video import Roi, open_clip
+from hal.video import open_clip
 
+from ..arguments import parse_lambda, parse_roi
 from ..outputs import check_output_file, check_output_folder
 from ..progress import ProgressBar
 from ..report import result_table, write_figures, write_json
@@ -91,26 +92,6 @@ def feature_options(args: argparse.Namespace) -> dict[str, Any]:
         "field": field,
         "common_scale": args.common_scale,
     }
-
-
-def parse_lambda(text: str) -> float | Literal["auto"]:
-    if text == "auto":
-        return "auto"
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number or 'auto', got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError("lambda must be > 0")
-    return value
-
-
-def parse_roi(text: str) -> Roi:
-    """`--roi` for argparse: a bad rectangle is a usage error like any other bad option."""
-    try:
-        return Roi.parse(text)
-    except InputError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def add_parser(subparsers: Any) -> None:

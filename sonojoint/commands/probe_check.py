@@ -18,6 +18,8 @@ from hal import usb_wire
 from hal.clock import ClockAligner
 from hal.telemed import TelemedConfig, TelemedProbe
 
+from ..arguments import add_usb_id_arguments
+
 
 def add_parser(subparsers: Any) -> None:
     parser = subparsers.add_parser(
@@ -26,8 +28,7 @@ def add_parser(subparsers: Any) -> None:
     parser.add_argument("--sim", action="store_true", help="use the simulated probe bridge")
     parser.add_argument("--seconds", type=float, default=5.0, help="how long to stream (5)")
     parser.add_argument("--timeout", type=float, default=2.0, help="give up after (2 s)")
-    parser.add_argument("--vid", type=lambda s: int(s, 16), help="bridge USB vendor id (hex)")
-    parser.add_argument("--pid", type=lambda s: int(s, 16), help="bridge USB product id (hex)")
+    add_usb_id_arguments(parser)
     parser.add_argument("--sim-fault", action="append", default=[], metavar="NAME",
                         help="with --sim: inject a fault (unplug, stall, truncate, corrupt, "
                         "duplicate, drop, no_frames)")  # fmt: skip

@@ -28,6 +28,7 @@ from hal.calibration import GoniometerCalibration
 from hal.device import AngleSource, ClockNs, ProbeSource
 from hal.errors import DeviceError, InputError
 
+from ..arguments import add_usb_id_arguments
 from ..progress import StatusLine
 
 HELP = """\
@@ -46,14 +47,6 @@ Ctrl-C (or SIGTERM) aborts: the trial being recorded is kept, marked aborted, an
 is marked incomplete; a kill -9 loses at most the last second (the trial reads as incomplete).
 Read the session with `sonojoint export` or from Python (docs/formats.md).
 """
-
-
-def _hex(text: str) -> int:
-    try:
-        return int(text, 16)
-    except ValueError:
-        message = f"expected a hex USB id (e.g. 1209), got {text!r}"
-        raise argparse.ArgumentTypeError(message) from None
 
 
 def add_parser(subparsers: Any) -> None:
@@ -91,8 +84,7 @@ def add_parser(subparsers: Any) -> None:
         "--seed", type=int, default=0, metavar="S", help="target amplitudes (and sim) seed"
     )
     p.add_argument("--size", type=int, default=256, help="with --sim: frame height in px (256)")
-    p.add_argument("--vid", type=_hex, help="probe bridge USB vendor id (hex, see lsusb)")
-    p.add_argument("--pid", type=_hex, help="probe bridge USB product id (hex)")
+    add_usb_id_arguments(p)
     p.add_argument("--port", help="goniometer adapter serial port (e.g. /dev/ttyUSB0)")
     p.add_argument("--baud", type=int, default=460800, help="goniometer baud rate (460800)")
     p.add_argument(

@@ -31,8 +31,8 @@ from hal.device import ProbeSource
 from hal.errors import InputError
 from hal.types import Frame
 
+from ..arguments import add_usb_id_arguments, parse_roi
 from ..outputs import check_output_file
-from .evaluate import parse_roi
 
 if TYPE_CHECKING:
     from sim_devices.participant import ParticipantConfig
@@ -96,8 +96,7 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--json", type=Path, metavar="FILE", help="write run statistics as JSON")
     p.add_argument("--roi", type=parse_roi, help="video: crop X,Y,W,H, as in evaluate")
     p.add_argument("--realtime", action="store_true", help="sim/video: pace at the frame rate")
-    p.add_argument("--vid", type=lambda s: int(s, 16), help="usb: bridge vendor id (hex)")
-    p.add_argument("--pid", type=lambda s: int(s, 16), help="usb: bridge product id (hex)")
+    add_usb_id_arguments(p, "usb: the probe bridge's")
     p.add_argument(
         "--usb-backend",
         help=f"usb: pyusb backend, {' or '.join(USB_BACKENDS)} (default ${USB_BACKEND_ENV}, "

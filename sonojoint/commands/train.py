@@ -24,10 +24,11 @@ from firmware_py.estimation.model_file import save_model
 from firmware_py.estimation.tracking import TrackerConfig
 from hal.errors import InputError
 
+from ..arguments import parse_lambda
 from ..outputs import check_output_file, check_output_folder
 from ..progress import ProgressBar
 from ..report import plain_json, result_table
-from .evaluate import add_feature_arguments, estimator_config, feature_options, parse_lambda
+from .evaluate import add_feature_arguments, estimator_config, feature_options
 
 DEFAULTS = TrainingThresholds()
 HELP = """\

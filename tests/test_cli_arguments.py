@@ -1,0 +1,56 @@
+"""The option types the commands share: a bad value is a usage error in one line, exit code 2."""
+
+from __future__ import annotations
+
+import pytest
+
+from sonojoint.cli import main
+
+# Enough of each command's arguments to reach the option under test.
+BEFORE = {
+    "evaluate": ["x.mp4", "y.mp4", "--calibrate", "1"],
+    "run": ["--model", "m"],
+    "train": ["session"],
+    "record": ["out"],
+    "calibrate": [],
+    "devices": [],
+    "probe-check": [],
+}
+
+
+def _usage_error(command: str, option: str, value: str, capsys: pytest.CaptureFixture[str]) -> str:
+    with pytest.raises(SystemExit) as exit_info:
+        main([command, *BEFORE[command], f"{option}={value}"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith(f"sonojoint {command}: error: argument {option}: "), last
+    return last
+
+
+@pytest.mark.parametrize("command", ["evaluate", "run"])
+@pytest.mark.parametrize(
+    ("text", "says"),
+    [("1,2,3", "expected X,Y,W,H"), ("a,b,c,d", "expected X,Y,W,H"), ("0,0,0,5", "W and H > 0")],
+)
+def test_a_bad_roi(command: str, text: str, says: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert says in _usage_error(command, "--roi", text, capsys)
+
+
+@pytest.mark.parametrize("command", ["run", "record", "calibrate", "devices", "probe-check"])
+@pytest.mark.parametrize(
+    ("text", "says"), [("zz", "expected a hex USB id"), ("12345", "4 hex digits")]
+)
+def test_a_bad_usb_id(
+    command: str, text: str, says: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert says in _usage_error(command, "--vid", text, capsys)
+
+
+@pytest.mark.parametrize("command", ["evaluate", "train", "calibrate"])
+@pytest.mark.parametrize(("text", "says"), [("abc", "a number or 'auto'"), ("0", "must be > 0")])
+def test_a_bad_lambda(
+    command: str, text: str, says: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert says in _usage_error(command, "--lam", text, capsys)
