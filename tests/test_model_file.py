@@ -111,6 +111,14 @@ def test_truncated_file_is_refused(
         load_model(path)
 
 
+def test_a_file_that_is_no_archive_is_refused_without_mention_of_pickles(tmp_path: Path) -> None:
+    path = tmp_path / "notes.sjmodel"
+    path.write_text("not a model\n")
+    with pytest.raises(ModelFileError, match="not a readable model file") as error:
+        load_model(path)
+    assert "pickle" not in str(error.value)
+
+
 def test_newer_version_is_refused(
     calibrated: tuple[Estimator, list[np.ndarray]], tmp_path: Path
 ) -> None:

@@ -209,27 +209,15 @@ def read_header(path: Path | str) -> dict[str, Any]:
     arrays: `load_model` does that before a model is used.
     """
     source = Path(path)
-    if not source.is_file():
-        raise ModelFileError(f"{source}: no such model file")
-    try:
-        with np.load(source, allow_pickle=False) as archive:
-            if "header" not in archive.files:
-                raise ModelFileError(f"{source}: not a sonojoint model (no header)")
-            raw = archive["header"]
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
-        raise ModelFileError(f"{source}: not a readable model file ({err})") from None
-    return _decode_header(source, raw)
+    arrays = _read_arrays(source, only="header")
+    if "header" not in arrays:
+        raise ModelFileError(f"{source}: not a sonojoint model (no header)")
+    return _decode_header(source, arrays["header"])
 
 
 def load_model(path: Path | str) -> SavedModel:
     source = Path(path)
-    if not source.is_file():
-        raise ModelFileError(f"{source}: no such model file")
-    try:
-        with np.load(source, allow_pickle=False) as archive:
-            arrays = {name: archive[name] for name in archive.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
-        raise ModelFileError(f"{source}: not a readable model file ({err})") from None
+    arrays = _read_arrays(source)
     if "header" not in arrays:
         raise ModelFileError(f"{source}: not a sonojoint model (no header)")
     header = _decode_header(source, arrays.pop("header"))
@@ -260,6 +248,24 @@ def load_model(path: Path | str) -> SavedModel:
         )
     except (KeyError, TypeError, ValueError) as err:
         raise ModelFileError(f"{source}: incomplete model file ({err})") from None
+
+
+def _read_arrays(source: Path, only: str | None = None) -> dict[str, npt.NDArray[Any]]:
+    """The archive's arrays (or just `only`, if it is there), never unpickling anything."""
+    if not source.is_file():
+        raise ModelFileError(f"{source}: no such model file")
+    # Checked first: on a file that is not a zip, np.load guesses at a pickle and says so.
+    if not zipfile.is_zipfile(source):
+        raise ModelFileError(
+            f"{source}: not a readable model file (not a whole .npz archive: cut short, or "
+            "not a model at all)"
+        )
+    try:
+        with np.load(source, allow_pickle=False) as archive:
+            names = archive.files if only is None else [n for n in archive.files if n == only]
+            return {name: archive[name] for name in names}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
+        raise ModelFileError(f"{source}: not a readable model file ({err})") from None
 
 
 def _feature_kind(value: object) -> FeatureKind:
