@@ -30,6 +30,37 @@ def parse_roi(text: str) -> Roi:
         raise argparse.ArgumentTypeError(str(err)) from None
 
 
+def positive_float(text: str) -> float:
+    """A number > 0 (a duration, a speed)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0:  # NaN too
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """A whole number >= 1 (a count)."""
+    return _int_at_least(text, 1)
+
+
+def natural_int(text: str) -> int:
+    """A whole number >= 0 (a seed, an index)."""
+    return _int_at_least(text, 0)
+
+
+def _int_at_least(text: str, least: int) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < least:
+        raise argparse.ArgumentTypeError(f"must be >= {least}, got {value}")
+    return value
+
+
 def parse_usb_id(text: str) -> int:
     """`--vid`, `--pid`: a USB id in hex, as lsusb prints it."""
     try:

@@ -15,6 +15,7 @@ BEFORE = {
     "calibrate": [],
     "devices": [],
     "probe-check": [],
+    "simulate": ["out"],
 }
 
 
@@ -54,3 +55,27 @@ def test_a_bad_lambda(
     command: str, text: str, says: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
     assert says in _usage_error(command, "--lam", text, capsys)
+
+
+@pytest.mark.parametrize(
+    ("command", "option", "text", "says"),
+    [
+        ("run", "--seconds", "-1", "must be > 0"),
+        ("run", "--seconds", "nan", "must be > 0"),
+        ("run", "--sim-cycles", "0", "must be >= 1"),
+        ("run", "--sim-trial", "-1", "must be >= 0"),
+        ("probe-check", "--seconds", "0", "must be > 0"),
+        ("evaluate", "--max-points", "0", "must be >= 1"),
+        ("evaluate", "--period-s", "0", "must be > 0"),
+        ("evaluate", "--cutoff-hz", "x", "expected a number"),
+        ("train", "--max-points", "1.5", "expected a whole number"),
+        ("calibrate", "--max-points", "-3", "must be >= 1"),
+        ("record", "--period-s", "-4", "must be > 0"),
+        ("simulate", "--seed", "-1", "must be >= 0"),
+        ("simulate", "--trials", "0", "must be >= 1"),
+    ],
+)
+def test_a_number_out_of_its_range(
+    command: str, option: str, text: str, says: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert says in _usage_error(command, option, text, capsys)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from firmware_py.estimation.filters import CausalFilter, FilterConfig, delay_s, filter_offline
+from hal.errors import InputError
 
 FS = 63.0
 
@@ -55,3 +56,9 @@ def test_frame_by_frame_equals_block() -> None:
 def test_none_is_identity() -> None:
     x = np.random.default_rng(0).standard_normal((50, 3))
     assert filter_offline(x, FilterConfig("none"), FS) is x
+
+
+@pytest.mark.parametrize("cutoff_hz", [0.0, 31.5, 40.0])
+def test_a_cutoff_the_frame_rate_cannot_carry_is_an_input_error(cutoff_hz: float) -> None:
+    with pytest.raises(InputError, match="below half the frame rate"):
+        FilterConfig(kind="causal", cutoff_hz=cutoff_hz).sos(63.0)

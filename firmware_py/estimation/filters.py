@@ -19,8 +19,14 @@ import numpy as np
 import numpy.typing as npt
 from scipy import signal
 
+from hal.errors import InputError
+
 FloatArray = npt.NDArray[np.float64]
 FilterKind = Literal["none", "zerophase", "causal"]
+
+
+class FilterInputError(InputError, ValueError):
+    """A filter that cannot be designed at this frame rate (a cutoff at or past Nyquist)."""
 
 
 @dataclass(frozen=True)
@@ -33,7 +39,10 @@ class FilterConfig:
 
     def sos(self, fs_hz: float) -> FloatArray:
         if not 0 < self.cutoff_hz < fs_hz / 2:
-            raise ValueError(f"cutoff {self.cutoff_hz} Hz must lie in (0, {fs_hz / 2}) Hz")
+            raise FilterInputError(
+                f"filter cutoff {self.cutoff_hz:g} Hz must lie in (0, {fs_hz / 2:.4g}) Hz, below "
+                "half the frame rate"
+            )
         return signal.butter(self.order, self.cutoff_hz, fs=fs_hz, output="sos")  # type: ignore[no-any-return]
 
     def describe(self) -> str:

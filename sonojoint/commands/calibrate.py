@@ -18,7 +18,7 @@ from typing import Any
 from firmware_py.estimation.estimator import COMMON_SCALE_LAMBDA
 from hal.errors import InputError
 
-from ..arguments import add_usb_id_arguments, parse_lambda
+from ..arguments import add_usb_id_arguments, parse_lambda, positive_int
 
 
 def add_parser(subparsers: Any) -> None:
@@ -93,7 +93,11 @@ def add_parser(subparsers: Any) -> None:
         help="simulated image depth in pixels; width follows the 60 mm array (256)",
     )
     p.add_argument(
-        "--max-points", type=int, default=1000, metavar="N", help="Shi-Tomasi points tracked (1000)"
+        "--max-points",
+        type=positive_int,
+        default=1000,
+        metavar="N",
+        help="Shi-Tomasi points tracked (1000)",
     )
     p.add_argument(
         "--lam",

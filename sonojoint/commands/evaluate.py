@@ -16,7 +16,7 @@ from firmware_py.estimation.tracking import TrackerConfig
 from hal.errors import InputError
 from hal.video import open_clip
 
-from ..arguments import parse_lambda, parse_roi
+from ..arguments import parse_lambda, parse_roi, positive_float, positive_int
 from ..outputs import check_output_file, check_output_folder
 from ..progress import ProgressBar
 from ..report import result_table, write_figures, write_json
@@ -121,9 +121,11 @@ def add_parser(subparsers: Any) -> None:
         default=None,
         help="low-pass on features: stream default none (causal only), within-trial zerophase",
     )
-    p.add_argument("--cutoff-hz", type=float, default=3.0, help="filter cutoff (default 3 Hz)")
-    p.add_argument("--period-s", type=float, help="movement period, for cycle trimming")
-    p.add_argument("--max-points", type=int, default=TrackerConfig.max_corners)
+    p.add_argument(
+        "--cutoff-hz", type=positive_float, default=3.0, help="filter cutoff (default 3 Hz)"
+    )
+    p.add_argument("--period-s", type=positive_float, help="movement period, for cycle trimming")
+    p.add_argument("--max-points", type=positive_int, default=TrackerConfig.max_corners)
     add_feature_arguments(p)
     p.add_argument("--json", type=Path, metavar="FILE", help="write the results as JSON")
     p.add_argument("--report", type=Path, metavar="DIR", help="write PNG figures")

@@ -18,7 +18,7 @@ from hal import usb_wire
 from hal.clock import ClockAligner
 from hal.telemed import TelemedConfig, TelemedProbe
 
-from ..arguments import add_usb_id_arguments
+from ..arguments import add_usb_id_arguments, positive_float
 
 
 def add_parser(subparsers: Any) -> None:
@@ -26,8 +26,10 @@ def add_parser(subparsers: Any) -> None:
         "probe-check", help="stream from the probe; report rate, drops, duplicates, latency"
     )
     parser.add_argument("--sim", action="store_true", help="use the simulated probe bridge")
-    parser.add_argument("--seconds", type=float, default=5.0, help="how long to stream (5)")
-    parser.add_argument("--timeout", type=float, default=2.0, help="give up after (2 s)")
+    parser.add_argument(
+        "--seconds", type=positive_float, default=5.0, help="how long to stream (5)"
+    )
+    parser.add_argument("--timeout", type=positive_float, default=2.0, help="give up after (2 s)")
     add_usb_id_arguments(parser)
     parser.add_argument("--sim-fault", action="append", default=[], metavar="NAME",
                         help="with --sim: inject a fault (unplug, stall, truncate, corrupt, "

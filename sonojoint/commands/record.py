@@ -28,7 +28,7 @@ from hal.calibration import GoniometerCalibration
 from hal.device import AngleSource, ClockNs, ProbeSource
 from hal.errors import DeviceError, InputError
 
-from ..arguments import add_usb_id_arguments
+from ..arguments import add_usb_id_arguments, positive_float
 from ..progress import StatusLine
 
 HELP = """\
@@ -62,7 +62,9 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument(
         "--cycles", type=int, default=18, metavar="C", help="target cycles per trial (default 18)"
     )
-    p.add_argument("--period-s", type=float, default=4.0, help="target period (default 4 s)")
+    p.add_argument(
+        "--period-s", type=positive_float, default=4.0, help="target period (default 4 s)"
+    )
     # Both spellings, so that a `sonojoint calibrate` command line works here too.
     p.add_argument(
         "--rest-s", "--rest", type=float, default=10.0, help="rest between trials (default 10)"

@@ -31,7 +31,7 @@ from hal.device import ProbeSource
 from hal.errors import InputError
 from hal.types import Frame
 
-from ..arguments import add_usb_id_arguments, parse_roi
+from ..arguments import add_usb_id_arguments, natural_int, parse_roi, positive_float, positive_int
 from ..outputs import check_output_file
 
 if TYPE_CHECKING:
@@ -92,7 +92,9 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--can", default="virtual", help="virtual, socketcan:CHANNEL, IFACE:CHANNEL")
     p.add_argument("--node", type=int, default=1, help="CANopen node ID (1..127, default 1)")
     p.add_argument("--exo-node", type=int, default=16, help="the exoskeleton's node ID (16)")
-    p.add_argument("--seconds", type=float, help="stop after this long (default: until SIGTERM)")
+    p.add_argument(
+        "--seconds", type=positive_float, help="stop after this long (default: until SIGTERM)"
+    )
     p.add_argument("--json", type=Path, metavar="FILE", help="write run statistics as JSON")
     p.add_argument("--roi", type=parse_roi, help="video: crop X,Y,W,H, as in evaluate")
     p.add_argument("--realtime", action="store_true", help="sim/video: pace at the frame rate")
@@ -102,9 +104,13 @@ def add_parser(subparsers: Any) -> None:
         help=f"usb: pyusb backend, {' or '.join(USB_BACKENDS)} (default ${USB_BACKEND_ENV}, "
         "else libusb)",
     )
-    p.add_argument("--sim-seed", type=int, default=0, help="sim: participant and phantom seed")
-    p.add_argument("--sim-trial", type=int, default=1, help="sim: trial index (0 calibrates)")
-    p.add_argument("--sim-cycles", type=int, default=18, help="sim: cycles per trial (18)")
+    p.add_argument(
+        "--sim-seed", type=natural_int, default=0, help="sim: participant and phantom seed"
+    )
+    p.add_argument(
+        "--sim-trial", type=natural_int, default=1, help="sim: trial index (0 calibrates)"
+    )
+    p.add_argument("--sim-cycles", type=positive_int, default=18, help="sim: cycles per trial (18)")
     p.set_defaults(run=run)
 
 

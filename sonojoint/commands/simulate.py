@@ -11,6 +11,7 @@ import cv2
 
 from hal.errors import InputError
 
+from ..arguments import natural_int, positive_int
 from ..outputs import check_output_folder
 from ..progress import ProgressBar
 from ..simulation import simulated_session
@@ -27,16 +28,18 @@ def add_parser(subparsers: Any) -> None:
         ),
     )
     p.add_argument("outdir", type=Path, metavar="OUTDIR")
-    p.add_argument("--trials", type=int, default=5, help="number of trials (default 5)")
-    p.add_argument("--seed", type=int, default=0, help="participant and phantom seed")
-    p.add_argument("--cycles", type=int, default=18, help="target cycles per trial (default 18)")
+    p.add_argument("--trials", type=positive_int, default=5, help="number of trials (default 5)")
+    p.add_argument("--seed", type=natural_int, default=0, help="participant and phantom seed")
+    p.add_argument(
+        "--cycles", type=positive_int, default=18, help="target cycles per trial (default 18)"
+    )
     p.add_argument("--size", type=int, default=512, help="frame side in px (default 512)")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.trials < 1 or args.cycles < 1 or args.size < 64:
-        raise InputError("--trials and --cycles must be >= 1, --size >= 64")
+    if args.size < 64:
+        raise InputError("--size must be >= 64")
     check_output_folder(args.outdir, "OUTDIR")
     args.outdir.mkdir(parents=True, exist_ok=True)
     session = simulated_session(args.trials, args.seed, args.cycles, args.size)

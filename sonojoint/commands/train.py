@@ -24,7 +24,7 @@ from firmware_py.estimation.model_file import save_model
 from firmware_py.estimation.tracking import TrackerConfig
 from hal.errors import InputError
 
-from ..arguments import parse_lambda
+from ..arguments import parse_lambda, positive_int
 from ..outputs import check_output_file, check_output_folder
 from ..progress import ProgressBar
 from ..report import plain_json, result_table
@@ -74,7 +74,7 @@ def add_parser(subparsers: Any) -> None:
     add_feature_arguments(p)
     p.add_argument(
         "--max-points",
-        type=int,
+        type=positive_int,
         metavar="N",
         default=TrackerConfig.max_corners,
         help=f"points to track (default {TrackerConfig.max_corners})",
