@@ -13,8 +13,8 @@ and adds what a device needs:
   k-th frame of a long calibration (between N and 2N frames, each lambda at its equivalent on
   the subsample) and then makes ONE Cholesky fit on all frames: far cheaper on a long
   calibration, but measured NOT faithful (on simulated calibrations it chose 3.8-110x larger
-  lambdas than all frames do with LOO, and its models' test RMSE was worse on average, 4.31
-  -> 6.13 deg), so it is not the default (docs/ridge.md).
+  lambdas than all frames do with LOO, and its models' test RMSE was worse on average, 3.74
+  -> 5.12 deg), so it is not the default (docs/ridge.md).
 - The standardization folded into raw-unit weights and an intercept, so that run time is one dot
   product, and a model that is plain arrays (the model file is data, never pickle).
 - An exact downdate for lost points: the model refit without some features, from a stored factor

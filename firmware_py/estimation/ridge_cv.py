@@ -21,7 +21,7 @@ and the fit on all frames then uses the chosen grid lambda itself.
 That equivalence holds for duplicated frames, not for these ones: measured on simulated
 calibrations (1512 frames x 712-738 features, every 3rd frame, 4 seeds), the subsample chose
 LOO lambdas 3.8-110x larger than all frames did and its models' test RMSE was worse on average
-(4.31 -> 6.13 deg); unscaled (lam_s used as is) it was still worse. Its 504 frames are fewer
+(3.74 -> 5.12 deg); unscaled (lam_s used as is) it was still worse. Its 504 frames are fewer
 than the features where all 1512 are more: a different regime (with every 2nd frame, 756 >
 712, LOO came within one grid step). So it is an opt-in (``select_frames``), not the default.
 """
