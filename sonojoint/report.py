@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from firmware_py.estimation.protocols import ProtocolResult
 
@@ -71,6 +72,25 @@ def write_json(result: ProtocolResult, path: Path) -> None:
     path.write_text(json.dumps(result_dict(result), indent=2) + "\n")
 
 
+PAUSE_SHOWN_S = 0.5  # a pause in the recording, or between clips, takes this long in a plot
+
+
+def laid_end_to_end(
+    t_s: npt.NDArray[np.float64], series: list[npt.NDArray[np.float64]], start_s: float
+) -> tuple[npt.NDArray[np.float64], list[npt.NDArray[np.float64]]]:
+    """Plot times from `start_s`, each pause (a step over PAUSE_SHOWN_S and over ten frames)
+    shortened to PAUSE_SHOWN_S, with a NaN in every series there: a calibration of several
+    pushes separated by rests is drawn as those pushes, not as lines straight across the rests.
+    """
+    steps = np.diff(t_s)
+    if steps.size == 0:
+        return t_s - t_s[0] + start_s, series
+    pause = steps > max(PAUSE_SHOWN_S, 10.0 * float(np.median(steps)))
+    shown = np.concatenate([[start_s], start_s + np.cumsum(np.where(pause, PAUSE_SHOWN_S, steps))])
+    breaks = np.flatnonzero(pause) + 1
+    return np.insert(shown, breaks, np.nan), [np.insert(s, breaks, np.nan) for s in series]
+
+
 def write_figures(result: ProtocolResult, folder: Path) -> list[Path]:
     """Angle over time (with the calibration boundary), estimated vs measured, RMSE per clip."""
     import matplotlib
@@ -81,21 +101,24 @@ def write_figures(result: ProtocolResult, folder: Path) -> list[Path]:
     folder.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
 
-    # 1. Measured and estimated angle over time, clips laid end to end.
+    # 1. Measured and estimated angle over time, clips (and the pauses in them) end to end.
     fig, ax = plt.subplots(figsize=(10, 4))
     offset = 0.0
     for clip in result.clips:
-        t = clip.t_s - clip.t_s[0] + offset
+        t, (measured, estimated) = laid_end_to_end(
+            clip.t_s, [clip.measured_deg, clip.estimated_deg], offset
+        )
         alpha = 0.5 if clip.role == "calibration" else 1.0
-        ax.plot(t, clip.measured_deg, color="black", lw=1.0, alpha=alpha)
-        ax.plot(t, clip.estimated_deg, color="tab:red", lw=1.0, alpha=alpha)
+        ax.plot(t, measured, color="black", lw=1.0, alpha=alpha)
+        ax.plot(t, estimated, color="tab:red", lw=1.0, alpha=alpha)
+        end = float(t[-1])
         if clip.role == "calibration":
-            ax.axvline(t[-1], color="tab:blue", ls="--", lw=1)
-            ax.text(t[-1], ax.get_ylim()[1], " calibration | test", va="top", color="tab:blue")
-        offset = float(t[-1]) + 0.5
+            ax.axvline(end, color="tab:blue", ls="--", lw=1)
+            ax.text(end, ax.get_ylim()[1], " calibration | test", va="top", color="tab:blue")
+        offset = end + PAUSE_SHOWN_S
     ax.plot([], [], color="black", label="measured")
     ax.plot([], [], color="tab:red", label="estimated")
-    ax.set_xlabel("time, clips end to end (s)")
+    ax.set_xlabel(f"time, clips end to end, pauses shown as {PAUSE_SHOWN_S:g} s (s)")
     ax.set_ylabel("angle (deg)")
     ax.set_title(f"{result.protocol}: RMSE {result.rmse_deg:.2f} deg, R^2 {result.r2:.3f}")
     ax.legend(loc="lower right")

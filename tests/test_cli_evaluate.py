@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from sonojoint.cli import main
@@ -167,3 +168,19 @@ def test_the_feature_scale_and_its_lambda_reach_the_saved_model_and_the_report(
     # An explicit --lam wins over the scale's own lambda.
     assert main([*argv, "--no-common-scale", "--lam", "3", "--json", str(report_path)]) == 0
     assert json.loads(report_path.read_text())["lambda"] == 3.0
+
+
+def test_a_pause_inside_a_clip_is_drawn_as_a_break_not_a_line() -> None:
+    from sonojoint.report import PAUSE_SHOWN_S, laid_end_to_end
+
+    frames = np.arange(4) / 63
+    t = np.concatenate([frames, 9.0 + frames])  # two pushes 9 s apart in one calibration row
+    angle = np.arange(8, dtype=np.float64)
+    shown, (series,) = laid_end_to_end(t, [angle], 2.0)
+    assert shown.shape == series.shape == (9,)
+    assert np.isnan(shown[4]) and np.isnan(series[4])  # matplotlib breaks the line there
+    kept = ~np.isnan(shown)
+    assert np.array_equal(series[kept], angle)
+    steps = np.diff(shown[kept])
+    assert steps[3] == pytest.approx(PAUSE_SHOWN_S)  # the 9 s rest, shortened
+    assert np.allclose(np.delete(steps, 3), 1 / 63) and shown[0] == 2.0
