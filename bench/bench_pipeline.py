@@ -23,7 +23,8 @@ into frame-to-frame LK, forward-backward LK, registration LK and the rest (Pytho
 Work bound. The default step once more, in alternating blocks of frames with OpenCV on one
 thread (its CPU work, and the bare pass's) and on all threads (the bare pass's time): the ratio
 to the bare pass that no schedule of this step on this machine's cores could beat
-(`work_bound`).
+(`work_bound`), and the tail of the bare pass's own one-thread work (p95, p99 over its
+median): CPU time leaves out waiting for a core, so that tail is the frames', not the machine's.
 
 Accuracy. The stream protocol (`stream`, calibrate then causal estimation) for each variant on
 the real splits: passive (calibrate push_01, test push_02) and isokinetic 030/120/210/500 run 01
@@ -421,8 +422,14 @@ def work_bound(
             previous = frame
     work_ratio = float(np.median(step_work) / np.median(bare_work))
     speedup = float(np.median(bare_work) / np.median(bare_time))
+    # The bare pass's CPU work has a tail of its own: frames whose points take LK more
+    # iterations. CPU time does not count the time a thread waits for a core, so this tail is
+    # what the frames ask of LK, apart from the machine's (the p99 targets face both).
+    work_p95, work_p99 = np.percentile(bare_work, [95, 99]) / np.median(bare_work)
     return {
         "bare_work_ms": float(np.median(bare_work)) * 1e3,
+        "bare_work_p95_over_median": float(work_p95),
+        "bare_work_p99_over_median": float(work_p99),
         "step_work_ms": float(np.median(step_work)) * 1e3,
         "bare_all_threads_ms": float(np.median(bare_time)) * 1e3,
         "cores": float(cores),
@@ -599,7 +606,10 @@ def report(result: dict[str, Any]) -> None:
         f" of CPU a frame, the bare pass {w['bare_work_ms']:.2f} ({w['work_ratio']:.2f}x); the "
         f"bare pass on {w['cores']:.0f} threads {w['bare_all_threads_ms']:.2f} ms "
         f"({w['bare_speedup']:.2f}x faster): no schedule of this step on {w['cores']:.0f} cores "
-        f"could come under {w['bound_ratio']:.2f}x it"
+        f"could come under {w['bound_ratio']:.2f}x it. The bare pass's one-thread work per "
+        f"frame: p95 {w['bare_work_p95_over_median']:.2f}x, p99 "
+        f"{w['bare_work_p99_over_median']:.2f}x its median (CPU time: the tail the frames "
+        "bring, without the machine's)"
     )
     mb, ma = result["machine_before"], result["machine_after"]
     print(
