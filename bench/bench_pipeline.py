@@ -23,8 +23,9 @@ into frame-to-frame LK, forward-backward LK, registration LK and the rest (Pytho
 Work bound. The default step once more, in alternating blocks of frames with OpenCV on one
 thread (its CPU work, and the bare pass's) and on all threads (the bare pass's time): the ratio
 to the bare pass that no schedule of this step on this machine's cores could beat
-(`work_bound`), and the tail of the bare pass's own one-thread work (p95, p99 over its
-median): CPU time leaves out waiting for a core, so that tail is the frames', not the machine's.
+(`work_bound`), and the tail of the bare pass's own one-thread work (`lk_work_tail`: p95,
+p99 over its median, the least of two passes): CPU time leaves out waiting for a core, so that
+tail is the frames', not the machine's.
 
 Accuracy. The stream protocol (`stream`, calibrate then causal estimation) for each variant on
 the real splits: passive (calibrate push_01, test push_02) and isokinetic 030/120/210/500 run 01
@@ -59,6 +60,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from firmware_py.cores import with_one_blas_thread
 from firmware_py.estimation.estimator import (
     Calibrator,
     Estimator,
@@ -66,7 +68,7 @@ from firmware_py.estimation.estimator import (
 )
 from firmware_py.estimation.protocols import frame_rate_hz, stream
 from firmware_py.estimation.recording import ArrayRecording
-from firmware_py.estimation.tracking import PointTracker, TrackerConfig
+from firmware_py.estimation.tracking import Points, PointTracker, TrackerConfig
 from hal.errors import InputError
 from hal.video import Roi, open_clip
 
@@ -399,6 +401,7 @@ def work_bound(
     bare_work: list[float] = []
     step_work: list[float] = []
     bare_time: list[float] = []
+    lk_inputs: list[tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8], Points]] = []
     previous = start_frame
     with opencv_threads(cores):  # and the caller's thread count back at the end
         for i, (frame, t) in enumerate(zip(test.images, test.t_s, strict=True)):
@@ -410,6 +413,7 @@ def work_bound(
             c0, t0 = time.process_time(), time.perf_counter()
             cv2.calcOpticalFlowPyrLK(previous, frame, points, None, **LK_PARAMS)
             c1, t1 = time.process_time(), time.perf_counter()
+            lk_inputs.append((previous, frame, points))
             estimator.step(frame, float(t))
             c2 = time.process_time()
             if first_of_block:  # it paid for resizing OpenCV's pool: not counted
@@ -422,21 +426,35 @@ def work_bound(
             previous = frame
     work_ratio = float(np.median(step_work) / np.median(bare_work))
     speedup = float(np.median(bare_work) / np.median(bare_time))
-    # The bare pass's CPU work has a tail of its own: frames whose points take LK more
-    # iterations. CPU time does not count the time a thread waits for a core, so this tail is
-    # what the frames ask of LK, apart from the machine's (the p99 targets face both).
-    work_p95, work_p99 = np.percentile(bare_work, [95, 99]) / np.median(bare_work)
     return {
         "bare_work_ms": float(np.median(bare_work)) * 1e3,
-        "bare_work_p95_over_median": float(work_p95),
-        "bare_work_p99_over_median": float(work_p99),
         "step_work_ms": float(np.median(step_work)) * 1e3,
         "bare_all_threads_ms": float(np.median(bare_time)) * 1e3,
         "cores": float(cores),
         "work_ratio": work_ratio,
         "bare_speedup": speedup,
         "bound_ratio": work_ratio * speedup / cores,
+        **lk_work_tail(lk_inputs),
     }
+
+
+def lk_work_tail(
+    inputs: Sequence[tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8], Points]], passes: int = 2
+) -> dict[str, float]:
+    """The tail the frames themselves bring to one bare LK pass: its CPU time per frame pair
+    with OpenCV on one thread (no wait for a core counted), the least of `passes` passes
+    (a VM can still bill a stolen moment as CPU time, never the other way), p95 and p99 over
+    the median. Frames whose points make LK iterate longer show up here; the machine's stalls
+    do not."""
+    work = np.full(len(inputs), np.inf)
+    with opencv_threads(1):
+        for _ in range(passes):
+            for i, (before, after, points) in enumerate(inputs):
+                c0 = time.process_time()
+                cv2.calcOpticalFlowPyrLK(before, after, points, None, **LK_PARAMS)
+                work[i] = min(work[i], time.process_time() - c0)
+    p95, p99 = np.percentile(work, [95, 99]) / np.median(work)
+    return {"lk_work_p95_over_median": float(p95), "lk_work_p99_over_median": float(p99)}
 
 
 def _median_of_repeats(per_repeat: list[dict[str, Any]]) -> dict[str, Any]:
@@ -488,6 +506,7 @@ def accuracy(splits: Sequence[Split], size: Size) -> dict[str, dict[str, dict[st
     return out
 
 
+@with_one_blas_thread  # as the protocols and the runtime loop run it (firmware_py/cores.py)
 def run(
     repeats: int = 3, splits: Sequence[Split] = SPLITS, accuracy_size: Size = None
 ) -> dict[str, Any]:
@@ -607,9 +626,9 @@ def report(result: dict[str, Any]) -> None:
         f"bare pass on {w['cores']:.0f} threads {w['bare_all_threads_ms']:.2f} ms "
         f"({w['bare_speedup']:.2f}x faster): no schedule of this step on {w['cores']:.0f} cores "
         f"could come under {w['bound_ratio']:.2f}x it. The bare pass's one-thread work per "
-        f"frame: p95 {w['bare_work_p95_over_median']:.2f}x, p99 "
-        f"{w['bare_work_p99_over_median']:.2f}x its median (CPU time: the tail the frames "
-        "bring, without the machine's)"
+        f"frame (least of two passes): p95 {w['lk_work_p95_over_median']:.2f}x, p99 "
+        f"{w['lk_work_p99_over_median']:.2f}x its median (CPU time: the tail the frames bring, "
+        "without the machine's)"
     )
     mb, ma = result["machine_before"], result["machine_after"]
     print(

@@ -30,7 +30,9 @@ from typing import Any
 import can
 import cv2
 import numpy as np
+import numpy.typing as npt
 
+from firmware_py.cores import with_one_blas_thread
 from firmware_py.estimation.estimator import Calibrator, Estimator, EstimatorConfig
 from firmware_py.estimation.filters import delay_s
 from firmware_py.estimation.tracking import TrackerConfig
@@ -39,6 +41,8 @@ from hal.can_link import CanConfig, CanLink
 from hal.types import Frame, GreyImage
 from hal.video_source import EndOfStreamError
 from sonojoint.simulation import simulated_session
+
+from .bench_pipeline import lk_work_tail
 
 LK: dict[str, Any] = {"winSize": (21, 21), "maxLevel": 3}
 FS = 63.0
@@ -98,6 +102,7 @@ def latency(size: int = 512, corners: int = 1000, frames: int = 1500) -> dict[st
     step_s: list[float] = []
     latency_ms: list[float] = []
     lk_s: list[float] = []
+    lk_inputs: list[tuple[GreyImage, GreyImage, npt.NDArray[np.float32]]] = []
     previous = images[0]
     try:
         for image in images[1:]:
@@ -111,6 +116,7 @@ def latency(size: int = 512, corners: int = 1000, frames: int = 1500) -> dict[st
             t2 = time.perf_counter()
             assert record.latency_ms is not None
             lk_s.append(t1 - t0)
+            lk_inputs.append((previous, image, points))
             step_s.append(t2 - t1)
             latency_ms.append(record.latency_ms)
             previous = image
@@ -131,6 +137,7 @@ def latency(size: int = 512, corners: int = 1000, frames: int = 1500) -> dict[st
         "step_p99_ms": float(np.percentile(step, 99)),
         "lk_p50_ms": float(np.median(lk)),
         "lk_p99_ms": float(np.percentile(lk, 99)),
+        **lk_work_tail(lk_inputs[10:]),
         "median_ratio": float(np.median(lat / lk)),
         "median_ratio_whole_step": float(np.median(step / lk)),
         "target_ratio": 1.3,
@@ -182,6 +189,7 @@ def memory(n: int, size: int = 160, corners: int = 150) -> dict[str, Any]:
     }
 
 
+@with_one_blas_thread  # as RuntimeLoop.run runs (firmware_py/cores.py)
 def run(frames: int = 20_000) -> dict[str, Any]:
     lat = latency()
     mem = memory(frames)
@@ -210,7 +218,10 @@ def report(r: dict[str, Any]) -> None:
         f"  latency (frame to angle frame sent) p50 {lat['latency_p50_ms']:.2f} ms, p99 "
         f"{lat['latency_p99_ms']:.2f} ms (target < 7.95: {ok(lat['latency_p99_ms'] < 7.95)}); "
         f"bare LK p50 {lat['lk_p50_ms']:.2f} ms, p99 {lat['lk_p99_ms']:.2f} ms; median ratio "
-        f"{lat['median_ratio']:.2f}x (target <= 1.3: {ok(lat['median_ratio'] <= 1.3)})"
+        f"{lat['median_ratio']:.2f}x (target <= 1.3: {ok(lat['median_ratio'] <= 1.3)}); "
+        f"bare LK's one-thread CPU work (least of two passes) p95 "
+        f"{lat['lk_work_p95_over_median']:.2f}x, p99 {lat['lk_work_p99_over_median']:.2f}x its "
+        "median (the frames' share of the tail)"
     )
     print(
         f"  whole iteration (drift control after the send included) p50 "

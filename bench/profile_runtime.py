@@ -41,6 +41,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from firmware_py.cores import with_one_blas_thread
 from hal.video_source import EndOfStreamError
 
 from .bench_runtime import LK, ListSource, _loop, _model
@@ -80,6 +81,7 @@ REST_PARTS = {
 }
 
 
+@with_one_blas_thread  # as RuntimeLoop.run runs (firmware_py/cores.py)
 def profile(size: int = 512, corners: int = 1000, frames: int | None = None) -> dict[str, Any]:
     estimator, images = _model(size, corners)
     n = len(images) if frames is None else min(frames, len(images))

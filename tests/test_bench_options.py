@@ -80,3 +80,20 @@ def test_the_work_bound_gives_opencv_its_threads_back_even_on_error() -> None:
     with pytest.raises(RuntimeError, match="mid-block"), opencv_threads(1):
         raise RuntimeError("mid-block")
     assert cv2.getNumThreads() == before
+
+
+def test_the_lk_work_tail_gives_opencv_its_threads_back() -> None:
+    """It runs LK on one thread, twice over the pairs; what it reports is a tail (p95 <= p99)."""
+    import numpy as np
+
+    from bench.bench_pipeline import lk_work_tail
+
+    rng = np.random.default_rng(0)
+    image = (rng.random((64, 64)) * 255).astype(np.uint8)
+    moved = np.roll(image, 1, axis=1)
+    points = np.array([[20.0, 20.0], [40.0, 30.0]], dtype=np.float32)
+    before = cv2.getNumThreads()
+    tail = lk_work_tail([(image, moved, points)] * 5, passes=2)
+    assert cv2.getNumThreads() == before
+    assert set(tail) == {"lk_work_p95_over_median", "lk_work_p99_over_median"}
+    assert 0 < tail["lk_work_p95_over_median"] <= tail["lk_work_p99_over_median"] < float("inf")

@@ -20,6 +20,7 @@ import numpy.typing as npt
 
 from hal.errors import InputError
 
+from ..cores import with_one_blas_thread
 from .estimator import Calibrator, Estimator, EstimatorConfig, calibration_features
 from .filters import FilterConfig, filter_offline
 from .metrics import r2, rmse
@@ -167,6 +168,7 @@ def track_recording(
     return np.stack(rows).astype(np.float64), always, tracker.n_points
 
 
+@with_one_blas_thread
 def within_trial(
     recordings: Sequence[Recording],
     config: EstimatorConfig,
@@ -223,6 +225,7 @@ def within_trial(
 # --- stream -----------------------------------------------------------------------------------
 
 
+@with_one_blas_thread
 def stream(
     recordings: Sequence[Recording],
     n_calibrate: int,

@@ -32,6 +32,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
+from firmware_py.cores import with_one_blas_thread
 from firmware_py.estimation.estimator import Estimate, Estimator
 from hal import can_wire as wire
 from hal.can_link import CanLink, CanSendError, LinkStatus
@@ -199,6 +200,7 @@ class RuntimeLoop:
         self._t0_ns = self._clock_ns()
         return registration
 
+    @with_one_blas_thread
     def run(self, first: Frame | None = None) -> RunStats:
         """Read the first frame (if not given), register, and loop until stopped."""
         if first is None:

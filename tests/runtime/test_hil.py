@@ -394,3 +394,17 @@ def test_cli_run_refuses_a_bad_source(model_file: Path, capsys: pytest.CaptureFi
 
     assert main(["run", "--model", str(model_file), "--source", "floppy"]) == 2
     assert "expected sim, usb or video:PATH" in capsys.readouterr().err
+
+
+def test_the_loop_runs_on_one_blas_thread(rig_factory: Callable[..., Rig]) -> None:
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    def blas_threads() -> set[int]:
+        return {int(lib["num_threads"]) for lib in threadpool_info() if lib["user_api"] == "blas"}
+
+    rig = rig_factory(max_seconds=1.0)
+    seen: list[set[int]] = []
+    with threadpool_limits(limits=2, user_api="blas"):
+        rig.run({5: lambda: seen.append(blas_threads())})
+        assert blas_threads() == {2}
+    assert seen == [{1}]
