@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -104,3 +105,15 @@ def test_roi_outside_the_frame(tmp_path: Path) -> None:
 def test_bad_roi_text(text: str) -> None:
     with pytest.raises(InputError, match=r"X,Y,W,H|W and H > 0"):
         Roi.parse(text)
+
+
+def test_clips_decode_on_one_ffmpeg_thread(tmp_path: Path) -> None:
+    """Decoding runs beside the tracking in a thread of its own: FFmpeg's threads would only
+    take cores from LK (hal/video.py `_capture`)."""
+    from hal.video import _capture
+
+    capture = _capture(moving_clip(tmp_path, "t", n=3, size=64))
+    try:
+        assert capture.isOpened() and capture.get(cv2.CAP_PROP_N_THREADS) == 1
+    finally:
+        capture.release()
