@@ -61,6 +61,14 @@ def _int_at_least(text: str, least: int) -> int:
     return value
 
 
+def can_node_id(text: str) -> int:
+    """`--node`, `--exo-node`: a CANopen node ID, 1..127."""
+    value = _int_at_least(text, 1)
+    if value > 127:
+        raise argparse.ArgumentTypeError(f"a CANopen node ID is 1..127, got {value}")
+    return value
+
+
 def parse_usb_id(text: str) -> int:
     """`--vid`, `--pid`: a USB id in hex, as lsusb prints it."""
     try:

@@ -73,6 +73,9 @@ def test_a_bad_lambda(
         ("record", "--period-s", "-4", "must be > 0"),
         ("simulate", "--seed", "-1", "must be >= 0"),
         ("simulate", "--trials", "0", "must be >= 1"),
+        ("run", "--node", "0", "must be >= 1"),
+        ("run", "--exo-node", "128", "a CANopen node ID is 1..127"),
+        ("calibrate", "--node", "200", "a CANopen node ID is 1..127"),
     ],
 )
 def test_a_number_out_of_its_range(

@@ -18,7 +18,7 @@ from typing import Any
 from firmware_py.estimation.estimator import COMMON_SCALE_LAMBDA
 from hal.errors import InputError
 
-from ..arguments import add_usb_id_arguments, parse_lambda, positive_int
+from ..arguments import add_usb_id_arguments, can_node_id, parse_lambda, positive_int
 
 
 def add_parser(subparsers: Any) -> None:
@@ -84,7 +84,9 @@ def add_parser(subparsers: Any) -> None:
         help="CAN for going live: virtual, socketcan:CHANNEL (default: virtual "
         "with simulated devices, socketcan:can0 with hardware)",
     )
-    p.add_argument("--node", type=int, default=1, help="CANopen node ID of sonojoint (1)")
+    p.add_argument(
+        "--node", type=can_node_id, default=1, help="CANopen node ID of sonojoint (1..127, 1)"
+    )
     p.add_argument(
         "--sim-height",
         type=int,

@@ -31,7 +31,14 @@ from hal.device import ProbeSource
 from hal.errors import InputError
 from hal.types import Frame
 
-from ..arguments import add_usb_id_arguments, natural_int, parse_roi, positive_float, positive_int
+from ..arguments import (
+    add_usb_id_arguments,
+    can_node_id,
+    natural_int,
+    parse_roi,
+    positive_float,
+    positive_int,
+)
 from ..outputs import check_output_file
 
 if TYPE_CHECKING:
@@ -90,8 +97,12 @@ def add_parser(subparsers: Any) -> None:
     )
     p.add_argument("--source", default="sim", help="sim, usb or video:PATH (default sim)")
     p.add_argument("--can", default="virtual", help="virtual, socketcan:CHANNEL, IFACE:CHANNEL")
-    p.add_argument("--node", type=int, default=1, help="CANopen node ID (1..127, default 1)")
-    p.add_argument("--exo-node", type=int, default=16, help="the exoskeleton's node ID (16)")
+    p.add_argument(
+        "--node", type=can_node_id, default=1, help="CANopen node ID (1..127, default 1)"
+    )
+    p.add_argument(
+        "--exo-node", type=can_node_id, default=16, help="the exoskeleton's node ID (16)"
+    )
     p.add_argument(
         "--seconds", type=positive_float, help="stop after this long (default: until SIGTERM)"
     )
