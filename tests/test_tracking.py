@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -13,7 +15,6 @@ from firmware_py.estimation.tracking import (
     configuration_distances,
 )
 from hal.errors import InputError
-from hal.types import GreyImage
 
 from .synthetic import texture, warp
 
@@ -252,15 +253,9 @@ def test_lost_points_are_left_out_of_lk_and_the_others_land_where_a_full_pass_pu
     passed: list[int] = []  # how many points each LK pass of the tracker gets
     lk_pass = tracker._lk_pass
 
-    def counted(
-        source: GreyImage,
-        target: GreyImage,
-        points: Points,
-        initial: Points | None = None,
-        level: int | None = None,
-    ) -> tuple[Points, BoolArray]:
-        passed.append(len(points))
-        return lk_pass(source, target, points, initial, level)
+    def counted(*args: Any, **kwargs: Any) -> tuple[Points, BoolArray]:
+        passed.append(len(args[2]))  # (source, target, points, ...)
+        return lk_pass(*args, **kwargs)
 
     tracker._lk_pass = counted  # type: ignore[method-assign]
     tracker.track(frame)

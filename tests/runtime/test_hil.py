@@ -397,10 +397,9 @@ def test_cli_run_refuses_a_bad_source(model_file: Path, capsys: pytest.CaptureFi
 
 
 def test_the_loop_runs_on_one_blas_thread(rig_factory: Callable[..., Rig]) -> None:
-    from threadpoolctl import threadpool_info, threadpool_limits
+    from threadpoolctl import threadpool_limits
 
-    def blas_threads() -> set[int]:
-        return {int(lib["num_threads"]) for lib in threadpool_info() if lib["user_api"] == "blas"}
+    from ..test_cores import blas_threads
 
     rig = rig_factory(max_seconds=1.0)
     seen: list[set[int]] = []
