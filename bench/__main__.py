@@ -35,6 +35,7 @@ NAMES = (
     "filters",
     "runtime",
     "drift",
+    "lambda",
 )
 
 

@@ -38,6 +38,9 @@ def result_table(result: ProtocolResult) -> str:
         f"{result.features}, lambda {result.lam:g}, {result.filter}, "
         f"{result.frames_per_s:.0f} frames/s"
     )
+    choice = result.extra.get("lambda_choice", "fixed")
+    if choice != "fixed":  # "auto": how it chose, or why it could not
+        lines.append(f"lambda {result.lam:g}: {choice}")
     return "\n".join(lines)
 
 

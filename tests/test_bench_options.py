@@ -1,5 +1,6 @@
 """The benches' command lines: `--tracker JSON` (checked field names, applied to every tracker),
-and `--help` on the benches without options; the work bound's thread switch."""
+and `--help` on the benches without options; the work bound's thread switch; bench_lambda's
+leave-one-recording-out score."""
 
 from __future__ import annotations
 
@@ -7,9 +8,10 @@ import argparse
 from types import ModuleType
 
 import cv2
+import numpy as np
 import pytest
 
-from bench import bench_can, bench_filters, bench_hal
+from bench import bench_can, bench_filters, bench_hal, bench_lambda
 from bench.bench_drift import _configs
 from bench.bench_pipeline import opencv_threads, tracker_changes
 from firmware_py.estimation.tracking import TrackerConfig
@@ -42,7 +44,7 @@ def test_bench_drift_applies_the_changes_to_both_trackers() -> None:
     }
 
 
-@pytest.mark.parametrize("module", [bench_can, bench_hal, bench_filters])
+@pytest.mark.parametrize("module", [bench_can, bench_hal, bench_filters, bench_lambda])
 def test_help_describes_the_bench_and_does_not_run_it(
     module: ModuleType, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -97,3 +99,20 @@ def test_the_lk_work_tail_gives_opencv_its_threads_back() -> None:
     assert cv2.getNumThreads() == before
     assert set(tail) == {"lk_work_p95_over_median", "lk_work_p99_over_median"}
     assert 0 < tail["lk_work_p95_over_median"] <= tail["lk_work_p99_over_median"] < float("inf")
+
+
+def test_one_trial_out_predicts_each_recording_from_the_others_only() -> None:
+    """Two recordings with opposite relations between features and angle: each predicted from
+    the other is wrong by about twice the angle, which a score that saw it would not be."""
+    rng = np.random.default_rng(0)
+    features = rng.standard_normal((200, 5))
+    weights = rng.standard_normal(5)
+    angles = np.r_[features[:100] @ weights, -(features[100:] @ weights)]
+    lams = np.array([1e-3, 1e5])
+    curve = bench_lambda.one_trial_out(features, angles, [0, 100, 200], lams)
+    # Small lambda: each half gets the other's (opposite) weights, error (2 y)^2 on average.
+    assert curve[0] > 3.0 * np.mean(angles**2)
+    # Huge lambda: each model predicts about its training recording's mean angle.
+    first, second = angles[:100], angles[100:]
+    means = np.r_[(first - second.mean()) ** 2, (second - first.mean()) ** 2].mean()
+    assert curve[1] == pytest.approx(means, rel=0.01)

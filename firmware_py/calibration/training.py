@@ -156,6 +156,7 @@ class TrainingReport:
             "points_found": self.stream.points_found,
             "points_kept": self.points_kept,
             "lambda": self.model.ridge.lam,
+            "lambda_choice": self.stream.extra.get("lambda_choice", "fixed"),
             "thresholds": dataclasses.asdict(self.thresholds),
             "refusal": self.refusal,
         }
@@ -271,8 +272,9 @@ def train(
     `n_calibrate`: trials that calibrate the saved model (default all but the last when there
     are two or more); the rest validate it causally. `config` shapes tracking and filtering
     (its `lam` is replaced by `lam`); `period_s` (default: the trials' own) trims cycles in the
-    within-trial protocol. `progress` is called with frame counts, as the protocols do; the
-    frames are tracked twice (once per protocol).
+    within-trial protocol and is the block and the gap of "auto"'s cross-validation.
+    `progress` is called with frame counts, as the protocols do; the frames are tracked twice
+    (once per protocol).
     """
     if not recordings:
         raise InputError("no trials to train on")
@@ -288,6 +290,8 @@ def train(
         )
     config = dataclasses.replace(config or EstimatorConfig(), lam=lam)
     period = _period_of(recordings, period_s)
+    if period is not None:  # "auto" holds out whole movement periods (lambda_choice.py)
+        config = dataclasses.replace(config, cv_block_s=period, cv_gap_s=period)
     paper, rows = _within_trial_rows(recordings, config, period, progress)
 
     if n_used == 0:

@@ -20,9 +20,10 @@ from hal.types import GreyImage
 
 from .field import DisplacementField, FieldConfig
 from .filters import CausalFilter, FilterConfig
+from .lambda_choice import choose_lambda
 from .recording import Recording
 from .ridge import DEFAULT_LAMBDA as RIDGE_DEFAULT_LAMBDA
-from .ridge import RidgeModel, fit_ridge
+from .ridge import RidgeModel
 from .tracking import BoolArray, Keyframes, PointTracker, TrackerConfig
 
 FloatArray = npt.NDArray[np.float64]
@@ -100,6 +101,11 @@ class EstimatorConfig:
     # Ridge lambda, "auto" (cross-validation), or None: the scale's own (`ridge_lambda`), so
     # that `common_scale=False`, given or `dataclasses.replace`d in, brings the paper's 10.
     lam: float | Literal["auto"] | None = None
+    # "auto" holds out blocks of this many seconds, and this many more on each side of them
+    # (h-block cross-validation, lambda_choice.py): the guided movement's period, so that no
+    # held-out frame is predicted from its own cycle.
+    cv_block_s: float = 4.0
+    cv_gap_s: float = 4.0
     min_kept_points: int = 20
     # Subtract the points' common translation (estimated from the healthy points, see
     # `relative_points`): a whole-view shift (the probe slipping over the skin) and the common
@@ -146,8 +152,11 @@ class EstimatorConfig:
     def ridge_lambda(self) -> float | Literal["auto"]:
         """The lambda the fit uses: `lam`, or the scale's own when it is None
         (`COMMON_SCALE_LAMBDA` on the common scale, `PAPER_LAMBDA` on the per-feature one)."""
-        if self.lam is not None:
-            return self.lam
+        return self.default_lambda if self.lam is None else self.lam
+
+    @property
+    def default_lambda(self) -> float:
+        """The scale's own lambda: what `lam=None` fits, and "auto" where it cannot choose."""
         return COMMON_SCALE_LAMBDA if self.common_scale else PAPER_LAMBDA
 
     def describe_features(self) -> str:
@@ -253,13 +262,18 @@ class Calibrator:
         # keep_downdate: lost points are later removed from the model exactly (Estimator).
         # Field features need none: a lost point just stops weighing in the field's fit.
         field_features = config.features == "field"
-        model = fit_ridge(
+        choice = choose_lambda(
             features,
             angles,
             config.ridge_lambda,
+            config.default_lambda,
+            fs_hz,
+            block_s=config.cv_block_s,
+            gap_s=config.cv_gap_s,
             keep_downdate=not field_features,
             common_scale=config.common_scale,
         )
+        model = choice.model
         self.tracker.learning = False
         # The kept points' mean positions over the calibration: the reference of relative and
         # field features, and (averaged over the points) the centre slip compensation holds to.
@@ -283,6 +297,7 @@ class Calibrator:
         if self._calibration_keyframes is None:  # one copy for every model of this calibration
             self._calibration_keyframes = self.tracker.keyframes.copy()
         estimator.calibration_keyframes = self._calibration_keyframes
+        estimator.lambda_choice = choice.how
         return estimator
 
 
@@ -335,6 +350,8 @@ class Estimator:
         # The keyframes as calibration left them (Calibrator.fit sets it): the tracker re-takes
         # keyframes as it runs (expiry, refresh), but a saved model must hold the calibration's.
         self.calibration_keyframes: Keyframes | None = None
+        # How the calibration chose lambda (lambda_choice.py); "fixed" for a model file's.
+        self.lambda_choice = "fixed"
 
     def _model_without(self, lost: BoolArray) -> RidgeModel:
         if not lost.any():

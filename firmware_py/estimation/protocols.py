@@ -272,7 +272,11 @@ def stream(
         estimator.model.lam,
         n_frames / elapsed,
         config.filter.describe(),
-        {"n_calibrate": n_calibrate, "keyframes": len(calibrator.tracker.keyframes)},
+        {
+            "n_calibrate": n_calibrate,
+            "keyframes": len(calibrator.tracker.keyframes),
+            "lambda_choice": estimator.lambda_choice,
+        },
         features=config.describe_features(),
     )
     return result, estimator
