@@ -105,9 +105,9 @@ def add_parser(subparsers: Any) -> None:
         "--lam",
         type=parse_lambda,
         default="auto",
-        help="ridge lambda of the trained model, or 'auto' (default: cross-validated, as "
-        f"`sonojoint train`; {COMMON_SCALE_LAMBDA:g}, the fixed default of `evaluate`, held "
-        "long sessions better, docs/drift.md)",
+        help="ridge lambda of the trained model, or 'auto' (default: h-block cross-validation, "
+        f"as `sonojoint train`; {COMMON_SCALE_LAMBDA:g} is the fixed default of `evaluate`, "
+        "docs/ridge.md)",
     )
     p.set_defaults(run=run)  # fmt: skip
 

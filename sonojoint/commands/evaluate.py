@@ -112,8 +112,10 @@ def add_parser(subparsers: Any) -> None:
         "--lam",
         type=parse_lambda,
         default=None,
-        help=f"ridge lambda, or 'auto' (cross-validated); default {COMMON_SCALE_LAMBDA:g} on the "
-        f"common scale, {PAPER_LAMBDA:g} (the paper's) with --no-common-scale",
+        help=f"ridge lambda, or 'auto' (with --calibrate: h-block cross-validation, 4 s blocks "
+        f"and gaps, or the default below on a calibration under 24 s; with --within-trial: "
+        f"leave-one-frame-out); default {COMMON_SCALE_LAMBDA:g} on the common scale, "
+        f"{PAPER_LAMBDA:g} (the paper's) with --no-common-scale",
     )
     p.add_argument(
         "--filter",

@@ -69,7 +69,9 @@ def add_parser(subparsers: Any) -> None:
         "--lam",
         type=parse_lambda,
         default=None,
-        help="ridge lambda, or 'auto' (default: cross-validated, on the common scale)",
+        help="ridge lambda, or 'auto' (the default: h-block cross-validation holding out one "
+        "movement period and one on each side, on the common scale; the scale's default lambda "
+        "when the calibration is shorter than 6 periods)",
     )
     add_feature_arguments(p)
     p.add_argument(
