@@ -57,11 +57,11 @@ class TrainingThresholds:
     """What a model must reach on its validation (the stream protocol's later frames).
 
     Defaults, from what this project measured with lambda "auto" when it was still
-    leave-one-frame-out (docs/models.md): on the
-    simulator (3 trials x 6 cycles, 256 px, 400 points, seeds 0 and 1, calibrate on 2) the
-    validation gave 1.6 and 1.1 deg, R^2 0.998-0.999, 352-357 points kept; on the real clips
-    (../shared/data/baxter-mg) 1.7 deg (passive), 4.1 and 5.0 deg (isokinetic 30 and
-    500 deg/s), R^2 0.95-0.99, 513-882 points kept. The isometric clips, where the muscle
+    leave-one-frame-out (docs/models.md): on the simulator (3 trials x 6 cycles, 256 px, 400
+    points, seeds 0 and 1, calibrate on 2) the validation gave 1.6 and 1.1 deg, R^2
+    0.998-0.999, 352-357 points kept; on the real clips (../shared/data/baxter-mg) 1.7 deg
+    (passive), 4.1 and 5.0 deg (isokinetic 30 and 500 deg/s), R^2 0.95-0.99, 513-882 points
+    kept. The isometric clips, where the muscle
     works while the angle stays put, gave 0.28 deg but R^2 -21: a model that learnt nothing
     about the angle, which only R^2 catches.
 
