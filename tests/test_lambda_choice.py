@@ -63,8 +63,8 @@ def test_a_calibration_too_short_for_the_blocks_gets_the_default_and_says_why() 
     choice = _choose(features, angle)
     assert choice.model.lam == COMMON_SCALE_LAMBDA and choice.model.cv is None
     assert choice.how == (
-        "the default: 23.0 s of calibration is too short for cross-validation in 4 s blocks "
-        "with 4 s gaps (needs 24 s)"
+        "the scale's default; 23.0 s of calibration is too short for cross-validation in 4 s "
+        "blocks with 4 s gaps (needs 24 s)"
     )
     # Just long enough: every fold still trains on at least half of the calibration.
     assert _choose(*_series(24.0)).model.cv is not None
@@ -78,7 +78,7 @@ def test_a_fixed_lambda_is_fitted_as_given() -> None:
 
 @pytest.mark.parametrize(
     ("lam", "block_s", "chose"),
-    [("auto", 1.0, "h-block"), ("auto", 4.0, "the default"), (300.0, 1.0, "fixed")],
+    [("auto", 1.0, "h-block"), ("auto", 4.0, "the scale's default"), (300.0, 1.0, "fixed")],
 )
 def test_the_calibrator_reports_how_it_chose(lam: float | str, block_s: float, chose: str) -> None:
     """Two 5 s synthetic trials: 10 s is enough for 1 s blocks and gaps, not for 4 s ones."""

@@ -67,8 +67,9 @@ def choose_lambda(
         )
         return LambdaChoice(
             default,
-            f"the default: {n_frames / fs_hz:.1f} s of calibration is too short for cross-"
-            f"validation in {block_s:g} s blocks with {gap_s:g} s gaps (needs {needed_s:g} s)",
+            f"the scale's default; {n_frames / fs_hz:.1f} s of calibration is too short for "
+            f"cross-validation in {block_s:g} s blocks with {gap_s:g} s gaps (needs "
+            f"{needed_s:g} s)",
         )
     model = fit_ridge(
         features,

@@ -193,7 +193,7 @@ def within_trial(
         x = filter_offline(features[keep], zerophase, fs)
         y = filter_offline(recording.angle_deg[keep], zerophase, fs)
         train, validation = split_train_validation(int(keep.sum()))
-        model = fit_ridge(x[train], y[train], config.ridge_lambda)
+        model = fit_ridge(x[train], y[train], config.ridge_lambda, common_scale=config.common_scale)
         measured = recording.angle_deg[keep][validation]
         results.append(
             ClipResult(
