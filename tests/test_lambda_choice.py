@@ -94,3 +94,43 @@ def test_the_calibrator_reports_how_it_chose(lam: float | str, block_s: float, c
     estimator = calibrator.fit(63.0)
     assert estimator.lambda_choice.startswith(chose)
     assert (estimator.model.cv is not None) == (chose == "h-block")
+
+
+class _CancelledError(Exception):
+    pass
+
+
+def test_the_cross_validation_can_be_cancelled_from_its_tick() -> None:
+    """The wizard cancels training by raising from its progress callback; block CV on a long
+    calibration runs a minute without frames to count, so it calls back as it goes."""
+    features, angle = _series(30.0)
+    ticks: list[int] = []
+    choose_lambda(
+        features, angle, "auto", COMMON_SCALE_LAMBDA, FS_HZ, block_s=4.0, gap_s=4.0,
+        keep_downdate=True, common_scale=True, tick=lambda: ticks.append(1),
+    )  # fmt: skip
+    assert ticks
+
+    def cancel() -> None:
+        raise _CancelledError
+
+    with pytest.raises(_CancelledError):
+        choose_lambda(
+            features, angle, "auto", COMMON_SCALE_LAMBDA, FS_HZ, block_s=4.0, gap_s=4.0,
+            keep_downdate=True, common_scale=True, tick=cancel,
+        )  # fmt: skip
+
+
+def test_the_calibrator_passes_its_progress_to_the_cross_validation() -> None:
+    config = EstimatorConfig(
+        tracker=TrackerConfig(max_corners=100, min_points=20, win_size_px=13, max_level=1),
+        lam="auto",
+        cv_block_s=1.0,
+        cv_gap_s=1.0,
+    )
+    calibrator = Calibrator(config)
+    for recording in (trial(0), trial(1)):
+        calibrator.add_recording(recording)
+    counts: list[int] = []
+    estimator = calibrator.fit(63.0, progress=counts.append)
+    assert estimator.lambda_choice.startswith("h-block") and counts and set(counts) == {0}

@@ -239,12 +239,19 @@ class Calibrator:
     def n_frames(self) -> int:
         return len(self.angles)
 
-    def fit(self, fs_hz: float, config: EstimatorConfig | None = None) -> Estimator:
+    def fit(
+        self,
+        fs_hz: float,
+        config: EstimatorConfig | None = None,
+        progress: Callable[[int], None] | None = None,
+    ) -> Estimator:
         """Fit on the points that stayed healthy through every calibration frame.
 
         `config` (default: the calibrator's) may differ in everything but the tracker, which
         has already run: several models from one calibration, e.g. to compare feature choices
         on one tracked stream (bench/bench_drift.py), all sharing this calibrator's tracker.
+        `progress` (the protocols' frame counter) is called with 0 while lambda="auto" works
+        through its cross-validation, so that a caller can cancel it by raising.
         """
         if self.tracker is None or self._always_healthy is None:
             raise InputError("no calibration frames")
@@ -272,6 +279,7 @@ class Calibrator:
             gap_s=config.cv_gap_s,
             keep_downdate=not field_features,
             common_scale=config.common_scale,
+            tick=None if progress is None else lambda: progress(0),
         )
         model = choice.model
         self.tracker.learning = False

@@ -20,6 +20,7 @@ scale's default lambda instead, and `LambdaChoice.how` says so.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -51,9 +52,11 @@ def choose_lambda(
     gap_s: float,
     keep_downdate: bool,
     common_scale: bool,
+    tick: Callable[[], None] | None = None,
 ) -> LambdaChoice:
     """Fit at `lam`, or for "auto" at the lambda h-block CV chooses (`default_lam` when the
-    calibration is shorter than `cross_validation_span_s`)."""
+    calibration is shorter than `cross_validation_span_s`). `tick` is called as the CV works
+    through its blocks (it can take a minute): raise from it to cancel."""
     if lam != "auto":
         fixed = fit_ridge(
             features, angles, lam, keep_downdate=keep_downdate, common_scale=common_scale
@@ -80,6 +83,7 @@ def choose_lambda(
         gap_frames=round(gap_s * fs_hz),
         keep_downdate=keep_downdate,
         common_scale=common_scale,
+        tick=tick,
     )
     return LambdaChoice(
         model, f"h-block cross-validation ({block_s:g} s blocks, {gap_s:g} s gaps each side)"

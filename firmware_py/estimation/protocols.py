@@ -242,7 +242,7 @@ def stream(
     for recording in recordings[:n_calibrate]:
         calibrator.add_recording(recording, progress)
     all_t = np.concatenate([r.t_s for r in recordings[:n_calibrate]])
-    estimator = calibrator.fit(frame_rate_hz(all_t))
+    estimator = calibrator.fit(frame_rate_hz(all_t), progress=progress)
     assert calibrator.tracker is not None
 
     results = [_calibration_fit(calibrator, recordings[:n_calibrate], estimator)]

@@ -35,7 +35,7 @@ gap on each side, "h-block" CV) instead, exactly, from the same factorization; i
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Literal, TypeAlias, cast
 
@@ -372,6 +372,7 @@ def fit_ridge(
     keep_downdate: bool = False,
     select_frames: int | None = None,
     common_scale: bool = False,
+    tick: Callable[[], None] | None = None,
 ) -> RidgeModel:
     """Fit the angle (degrees, frames) on the features (frames x features), as the paper does.
 
@@ -403,6 +404,9 @@ def fit_ridge(
     one tridiagonal reduction, the GCV curve only. The downdate factor is features x r (r =
     the varying features for a primal fit, or the smaller dimension after an eigendecomposition
     or a kernel fit).
+
+    ``tick``: called as block CV on every frame works through its held-out blocks, so that a
+    caller can cancel a long fit by raising from it.
     """
     Xa, ya = _validated(X, y)
     n, p = Xa.shape
@@ -462,7 +466,7 @@ def fit_ridge(
     elif auto:
         spec = Spectrum.of(Zv, t, kernel)
         grid = lambda_grid(lam_grid)
-        cv = cv_curve(spec, t, grid, criterion, block_frames, gap_frames, angle_std**2)
+        cv = cv_curve(spec, t, grid, criterion, block_frames, gap_frames, angle_std**2, tick)
         lam_value = float(cv.lambdas[cv.best_index])
         w_v = spec.weights(lam_value)
         if keep_downdate:  # the eigenvectors are there: the factor costs one product

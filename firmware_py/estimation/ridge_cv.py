@@ -181,8 +181,12 @@ def cv_curve(
     block_frames: int,
     gap_frames: int,
     angle_var: float,
+    tick: Callable[[], None] | None = None,
 ) -> CVCurve:
-    """LOO, GCV and optionally block CV for every lambda, from the spectrum alone."""
+    """LOO, GCV and optionally block CV for every lambda, from the spectrum alone.
+
+    `tick` is called after each batch of held-out blocks (block CV can take a minute on a long
+    calibration): a caller that must stay cancellable raises from it."""
     n = t.shape[0]
     phi = spec.phi(lams)
     resid = t[:, None] - spec.rows @ (spec.proj[:, None] * phi)
@@ -206,6 +210,8 @@ def cv_curve(
                 rhs = resid[idx].transpose(2, 0, 1)[..., None]  # (lambdas, blocks, m, 1)
                 e = np.linalg.solve(np.eye(m) - (h_ss + 1.0 / n), rhs)[..., lo:hi, 0]
                 sq += np.sum(e * e, axis=(1, 2))
+                if tick is not None:
+                    tick()
         block = sq / n * angle_var
     lev = (spec.rows * spec.rows) @ phi + 1.0 / n
     with np.errstate(divide="ignore", invalid="ignore"):
