@@ -46,6 +46,8 @@ async def test_a_refused_model_shows_its_reason_and_is_not_saved(tmp_path: Path)
         await _trained(app, pilot)
         text = screen_text(app)
         assert "Model refused" in text and "validation RMSE" in text
+        # "auto" on a 5 s calibration: the default lambda, and why.
+        assert "lambda 300 (the scale's default" in " ".join(text.split())
         assert "trial1" in text and "trial2" in text and "mean +/- sd" in text
         braille = [c for c in text if 0x2801 <= ord(c) <= 0x28FF]
         assert len(braille) > 50  # the estimated-vs-measured plot is drawn

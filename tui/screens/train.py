@@ -129,6 +129,10 @@ class TrainScreen(StepScreen):
             f"R^2 {_fmt(report.validation_r2, '.3f')}, {report.points_kept} points, "
             f"lambda {report.model.ridge.lam:.3g}"
         )
+        choice = report.stream.extra.get("lambda_choice", "fixed")
+        if choice != "fixed":  # "auto": how it chose, or why it used the default
+            stream += f" ({choice})"
+
         if report.refusal is None:
             verdict = f"[b green]Model accepted[/]: {stream}. s saves it and goes live."
         else:
