@@ -9,8 +9,7 @@ back to back took 2.61-2.92 s with one BLAS thread against 3.06-3.41 s with two 
 each, alternating), and `evaluate` ran at 144 against 138 frames/s. So the protocols and the
 runtime loop run BLAS on one thread while they run (`one_blas_thread`), the calibration's fit
 inside them included: at the sizes a calibration has it is about as fast on one thread, and
-steadier under load (bench_ridge); "auto"'s h-block cross-validation took 12 s on two threads
-against 13-16 s on one (3780 x 800, docs/ridge.md).
+steadier under load (bench_ridge).
 """
 
 from __future__ import annotations

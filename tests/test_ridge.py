@@ -22,6 +22,7 @@ from firmware_py.estimation.ridge import (
     default_lambda_grid,
     fit_ridge,
 )
+from firmware_py.estimation.ridge_cv import BlockRoute, Spectrum, block_squares, check_blocks
 
 Arr = npt.NDArray[np.float64]
 Index = npt.NDArray[np.intp]
@@ -184,6 +185,45 @@ def test_block_cv_matches_brute_force_refits(n: int, p: int, block: int, gap: in
     assert np.max(np.abs(model.cv.block_mse_deg2 / brute - 1.0)) < 1e-8
     if block == 1 and gap == 0:
         assert np.allclose(model.cv.block_mse_deg2, model.cv.loo_mse_deg2, rtol=1e-10)
+
+
+@pytest.mark.parametrize(
+    ("n", "p", "block", "gap"), [(40, 12, 5, 0), (40, 12, 4, 2), (400, 20, 100, 50)]
+)
+@pytest.mark.parametrize("route", ["woodbury", "refit", "auto"])
+def test_both_block_cv_routes_match_brute_force_refits(
+    n: int, p: int, block: int, gap: int, route: BlockRoute
+) -> None:
+    """The m x m held-out systems and the per-fold eigendecompositions compute one quantity;
+    at 400 x 20 with 200-frame spans "auto" takes the refit."""
+    X, y = make_data(n, p, seed=4)
+    Z, t = standardize(X, y)
+    spec = Spectrum.of(Z, t, kernel=False)
+    lams = np.array([0.05, 1.0, 30.0, 1e4])
+    phi = spec.phi(lams)
+    resid = t[:, None] - spec.rows @ (spec.proj[:, None] * phi)
+    blocks = check_blocks(n, block, gap)
+    groups = [
+        (
+            np.arange(span.start, span.stop),
+            np.arange(span.start + part.start, span.start + part.stop),
+        )
+        for span, part in blocks
+    ]
+    brute = np.array([heldout_mse(Z, t, lam, groups) * n for lam in lams])
+    got = block_squares(spec, t, resid, phi, lams, blocks, route)
+    assert np.max(np.abs(got / brute - 1.0)) < 1e-8
+
+
+def test_the_refit_route_is_for_primal_fits() -> None:
+    X, y = make_data(12, 40, seed=4)
+    Z, t = standardize(X, y)
+    spec = Spectrum.of(Z, t, kernel=True)
+    lams = np.array([1.0])
+    phi = spec.phi(lams)
+    resid = t[:, None] - spec.rows @ (spec.proj[:, None] * phi)
+    with pytest.raises(RidgeInputError, match="primal"):
+        block_squares(spec, t, resid, phi, lams, check_blocks(12, 3, 0), "refit")
 
 
 @pytest.mark.parametrize("criterion", ["loo", "gcv", "block"])

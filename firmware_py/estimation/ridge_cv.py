@@ -7,7 +7,9 @@ calibration statistics, the mean refit because the hat matrix carries its 1/n te
 - ``"loo"``: leave one frame out; ``"gcv"``: LOO with every leverage replaced by the mean;
   ``"block"``: leave contiguous blocks out (optionally with a gap each side, "h-block" CV).
 - From ONE eigendecomposition of the smaller Gram matrix (``Spectrum``), O(n r) per lambda, or,
-  for GCV alone, one tridiagonal reduction without eigenvectors (``gcv_tridiagonal``).
+  for GCV alone, one tridiagonal reduction without eigenvectors (``gcv_tridiagonal``). Block
+  CV adds a small system per block and lambda, or, where spans are long against the features,
+  one eigendecomposition per fold instead (``block_squares`` takes the cheaper).
 
 On a long calibration both still cost a full eigendecomposition (or tridiagonal reduction) of a
 features x features matrix, several times a plain primal solve. ``select_on_subsample`` scores
@@ -192,26 +194,8 @@ def cv_curve(
     resid = t[:, None] - spec.rows @ (spec.proj[:, None] * phi)
     block = None
     if criterion == "block":
-        # Leaving out a set S: its held-out residuals are (I - H_SS)^-1 r_S (exact for any
-        # quadratic penalty); only the scored part of S (the block without its gaps) counts.
-        # Blocks of one shape (length, scored part) are solved as a batch, as many at a time
-        # as keep the (lambdas, blocks, length, r) temporary under _BLOCK_BATCH_FLOATS.
-        shapes: dict[tuple[int, int, int], list[int]] = {}
-        for span, scored in check_blocks(n, block_frames, gap_frames):
-            key = (span.stop - span.start, scored.start, scored.stop)
-            shapes.setdefault(key, []).append(span.start)
-        sq = np.zeros(lams.size)
-        for (m, lo, hi), starts in shapes.items():
-            step = max(1, _BLOCK_BATCH_FLOATS // (lams.size * m * spec.rows.shape[1]))
-            for first in range(0, len(starts), step):
-                idx = np.asarray(starts[first : first + step])[:, None] + np.arange(m)
-                rs = spec.rows[idx]  # (blocks, m, r)
-                h_ss = (rs[None] * phi.T[:, None, None, :]) @ rs.transpose(0, 2, 1)[None]
-                rhs = resid[idx].transpose(2, 0, 1)[..., None]  # (lambdas, blocks, m, 1)
-                e = np.linalg.solve(np.eye(m) - (h_ss + 1.0 / n), rhs)[..., lo:hi, 0]
-                sq += np.sum(e * e, axis=(1, 2))
-                if tick is not None:
-                    tick()
+        blocks = check_blocks(n, block_frames, gap_frames)
+        sq = block_squares(spec, t, resid, phi, lams, blocks, tick=tick)
         block = sq / n * angle_var
     lev = (spec.rows * spec.rows) @ phi + 1.0 / n
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -219,6 +203,98 @@ def cv_curve(
     loo = np.mean(loo_res * loo_res, axis=0) * angle_var
     gcv = np.mean(resid * resid, axis=0) / (1.0 - np.mean(lev, axis=0)) ** 2 * angle_var
     return CVCurve(lams, loo, gcv, block, criterion)
+
+
+BlockRoute: TypeAlias = Literal["auto", "woodbury", "refit"]
+# Flops of an eigendecomposition with vectors (LAPACK's divide and conquer), in units of q^3.
+_EIGH_FLOPS = 10.0
+
+
+def block_squares(
+    spec: Spectrum,
+    t: Float64Array,
+    resid: Float64Array,
+    phi: Float64Array,
+    lams: Float64Array,
+    blocks: list[tuple[slice, slice]],
+    route: BlockRoute = "auto",
+    tick: Callable[[], None] | None = None,
+) -> Float64Array:
+    """Summed squared held-out residuals of every lambda, each block refit without its span.
+
+    Two exact routes; "auto" takes the cheaper by flop count, shape by shape:
+    - "woodbury": leaving out a set S, its held-out residuals are (I - H_SS)^-1 r_S (exact for
+      any quadratic penalty), one m x m system per block and lambda (m the span's frames);
+    - "refit" (primal only): each block's span is taken off the Gram matrix, re-centred on the
+      frames left, and that fold's own eigendecomposition serves every lambda. It does not grow
+      with the grid, so it wins once spans are long against the features.
+    Only the scored part of each span (the block without its gaps) counts. `tick` is called
+    after each batch of blocks.
+    """
+    n = t.shape[0]
+    r = spec.rows.shape[1]
+    # Blocks of one shape (span length, scored part) are solved as a batch, as many at a time
+    # as keep the (lambdas, blocks, length, r) temporary under _BLOCK_BATCH_FLOATS.
+    shapes: dict[tuple[int, int, int], list[int]] = {}
+    for span, scored in blocks:
+        key = (span.stop - span.start, scored.start, scored.stop)
+        shapes.setdefault(key, []).append(span.start)
+    gram = g = None
+    sq = np.zeros(lams.size)
+    for (m, lo, hi), starts in shapes.items():
+        woodbury = lams.size * (2.0 * m * m * r + m**3 / 3.0)
+        refit = _EIGH_FLOPS * r**3 + 2.0 * m * r * r
+        if route == "refit" or (route == "auto" and not spec.kernel and refit < woodbury):
+            if spec.kernel:
+                raise RidgeInputError("the refit route of block CV is for primal fits")
+            if gram is None:
+                gram = (spec.vectors * spec.s2) @ spec.vectors.T  # Z^T Z from its spectrum
+                g = spec.vectors @ spec.proj  # Z^T t
+            assert g is not None
+            for start in starts:
+                sq += _refit_block(spec.Z, t, gram, g, lams, slice(start, start + m), lo, hi)
+                if tick is not None:
+                    tick()
+            continue
+        step = max(1, _BLOCK_BATCH_FLOATS // (lams.size * m * r))
+        for first in range(0, len(starts), step):
+            idx = np.asarray(starts[first : first + step])[:, None] + np.arange(m)
+            rs = spec.rows[idx]  # (blocks, m, r)
+            h_ss = (rs[None] * phi.T[:, None, None, :]) @ rs.transpose(0, 2, 1)[None]
+            rhs = resid[idx].transpose(2, 0, 1)[..., None]  # (lambdas, blocks, m, 1)
+            e = np.linalg.solve(np.eye(m) - (h_ss + 1.0 / n), rhs)[..., lo:hi, 0]
+            sq += np.sum(e * e, axis=(1, 2))
+            if tick is not None:
+                tick()
+    return sq
+
+
+def _refit_block(
+    Z: Float64Array,
+    t: Float64Array,
+    gram: Float64Array,
+    g: Float64Array,
+    lams: Float64Array,
+    span: slice,
+    lo: int,
+    hi: int,
+) -> Float64Array:
+    """Squared residuals (one per lambda) of span[lo:hi], fitted on every frame outside span.
+
+    Z and t are centred over all frames, so the frames left sum to minus the span's."""
+    z_out, t_out = Z[span], t[span]
+    n_train = t.shape[0] - z_out.shape[0]
+    mu = -z_out.sum(axis=0) / n_train
+    tau = -float(t_out.sum()) / n_train
+    gram_train = gram - z_out.T @ z_out - n_train * np.outer(mu, mu)
+    g_train = g - z_out.T @ t_out - n_train * tau * mu
+    s2, vectors = sla.eigh(gram_train, overwrite_a=True, check_finite=False, driver=_EIGH_DRIVER)
+    s2 = np.maximum(s2, 0.0)
+    rows = (z_out[lo:hi] - mu) @ vectors
+    coef = (vectors.T @ g_train)[:, None] / (s2[:, None] + lams[None, :])
+    e = t_out[lo:hi, None] - tau - rows @ coef
+    sq: Float64Array = np.sum(e * e, axis=0)
+    return sq
 
 
 def selection_stride(n: int, select_frames: int | None) -> int:
