@@ -34,7 +34,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-import firmware_py.estimation.estimator as estimator_module
+import firmware_py.estimation.lambda_choice as lambda_choice_module
 from firmware_py.estimation.estimator import EstimatorConfig
 from firmware_py.estimation.protocols import stream
 from firmware_py.estimation.recording import ArrayRecording
@@ -81,7 +81,7 @@ def write_clip(recording: ArrayRecording, folder: Path) -> Path:
 @contextlib.contextmanager
 def timed_fits(record: list[tuple[float, Any, Any]]) -> Iterator[None]:
     """Time every `fit_ridge` the calibrator makes, keeping its inputs."""
-    namespace = vars(estimator_module)  # where `Calibrator.fit` looks `fit_ridge` up
+    namespace = vars(lambda_choice_module)  # where `Calibrator.fit`'s choice calls it
     inner = namespace["fit_ridge"]
 
     def wrapper(X: Any, y: Any, lam: Any = 10.0, **kwargs: Any) -> RidgeModel:

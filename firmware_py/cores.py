@@ -7,9 +7,10 @@ second BLAS thread buys next to nothing, and its spinning worker takes a core fr
 pass. Measured on the real frames at 512 px with 1000 points (2026-12-17): 397 offline steps
 back to back took 2.61-2.92 s with one BLAS thread against 3.06-3.41 s with two (four runs
 each, alternating), and `evaluate` ran at 144 against 138 frames/s. So the protocols and the
-runtime loop run BLAS on one thread while they run (`one_blas_thread`), the calibration's fit
-inside them included: at the sizes a calibration has it is about as fast on one thread, and
-steadier under load (bench_ridge).
+runtime loop run BLAS on one thread while they track frames (`one_blas_thread`). The stream
+protocol's calibration fit, between its two loops, keeps the library's threads: "auto"'s
+h-block cross-validation is one large job (34 s on two threads against 48 s on one, two trials
+at 1000 points, docs/ridge.md).
 """
 
 from __future__ import annotations

@@ -35,8 +35,15 @@ def test_both_protocols_track_every_frame_on_one_blas_thread(tmp_path: Path) -> 
     ]
     config = EstimatorConfig(tracker=TrackerConfig(max_corners=100))
     seen: list[set[int]] = []
+
+    def frames_seen(n: int) -> None:
+        # Frames only: "auto"'s cross-validation calls with 0 from the fit, which runs with
+        # the library's threads between the two loops.
+        if n:
+            seen.append(blas_threads())
+
     with threadpool_limits(limits=2, user_api="blas"):
-        stream(clips, 1, config, progress=lambda n: seen.append(blas_threads()))
+        stream(clips, 1, config, progress=frames_seen)
         assert blas_threads() == {2}
         n_stream = len(seen)
         within_trial(clips, config, 0.2, progress=lambda n: seen.append(blas_threads()))

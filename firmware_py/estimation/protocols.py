@@ -20,7 +20,7 @@ import numpy.typing as npt
 
 from hal.errors import InputError
 
-from ..cores import with_one_blas_thread
+from ..cores import one_blas_thread, with_one_blas_thread
 from .estimator import Calibrator, Estimator, EstimatorConfig, calibration_features
 from .filters import FilterConfig, filter_offline
 from .metrics import r2, rmse
@@ -225,43 +225,35 @@ def within_trial(
 # --- stream -----------------------------------------------------------------------------------
 
 
-@with_one_blas_thread
 def stream(
     recordings: Sequence[Recording],
     n_calibrate: int,
     config: EstimatorConfig,
     progress: Progress | None = None,
 ) -> tuple[ProtocolResult, Estimator]:
-    """Calibrate on the first `n_calibrate` recordings, then estimate the rest causally."""
+    """Calibrate on the first `n_calibrate` recordings, then estimate the rest causally.
+
+    The frames are tracked on one BLAS thread (firmware_py/cores.py). The fit between is one
+    large job with the library's threads: "auto"'s h-block cross-validation of two trials at
+    1000 points took 34 s on two against 48 s on one (docs/ridge.md).
+    """
     if not 0 < n_calibrate < len(recordings):
         raise InputError(
             f"--calibrate {n_calibrate}: need 1 <= N < the number of clips ({len(recordings)})"
         )
     start = time.perf_counter()
     calibrator = Calibrator(config)
-    for recording in recordings[:n_calibrate]:
-        calibrator.add_recording(recording, progress)
+    with one_blas_thread():
+        for recording in recordings[:n_calibrate]:
+            calibrator.add_recording(recording, progress)
     all_t = np.concatenate([r.t_s for r in recordings[:n_calibrate]])
     estimator = calibrator.fit(frame_rate_hz(all_t), progress=progress)
     assert calibrator.tracker is not None
 
-    results = [_calibration_fit(calibrator, recordings[:n_calibrate], estimator)]
-    for recording in recordings[n_calibrate:]:
-        estimates = np.empty(recording.n_frames)
-        for i, (frame, t) in enumerate(zip(recording.frames(), recording.t_s, strict=False)):
-            estimates[i] = estimator.step(frame, float(t)).angle_deg
-            if progress:
-                progress(1)
-        results.append(
-            ClipResult(
-                recording.name,
-                "test",
-                recording.t_s,
-                recording.angle_deg,
-                estimates,
-                recording.n_frames,
-            )
-        )
+    with one_blas_thread():
+        results = [_calibration_fit(calibrator, recordings[:n_calibrate], estimator)]
+        for recording in recordings[n_calibrate:]:
+            results.append(_estimated(estimator, recording, progress))
     elapsed = time.perf_counter() - start
     n_frames = sum(r.n_frames for r in recordings)
     result = ProtocolResult(
@@ -280,6 +272,18 @@ def stream(
         features=config.describe_features(),
     )
     return result, estimator
+
+
+def _estimated(estimator: Estimator, recording: Recording, progress: Progress | None) -> ClipResult:
+    """One test recording estimated causally, frame by frame, as the device would."""
+    estimates = np.empty(recording.n_frames)
+    for i, (frame, t) in enumerate(zip(recording.frames(), recording.t_s, strict=False)):
+        estimates[i] = estimator.step(frame, float(t)).angle_deg
+        if progress:
+            progress(1)
+    return ClipResult(
+        recording.name, "test", recording.t_s, recording.angle_deg, estimates, recording.n_frames
+    )
 
 
 def _calibration_fit(
