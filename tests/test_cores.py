@@ -1,4 +1,5 @@
-"""The per-frame loops run BLAS on one thread (firmware_py/cores.py), and give the count back."""
+"""The per-frame loops run BLAS on one thread (firmware_py/cores.py) and give the count back;
+the stream protocol's calibration fit, between its loops, runs with the library's threads."""
 
 from __future__ import annotations
 
@@ -33,14 +34,16 @@ def test_both_protocols_track_every_frame_on_one_blas_thread(tmp_path: Path) -> 
         open_clip(moving_clip(tmp_path, "c0", n=130, t0_s=0.0)),
         open_clip(moving_clip(tmp_path, "c1", n=60, t0_s=130 / 63)),
     ]
-    config = EstimatorConfig(tracker=TrackerConfig(max_corners=100))
+    # "auto" with 0.3 s blocks and gaps: the 130-frame calibration (2.1 s) is long enough for
+    # h-block CV, which calls progress with 0 from the fit.
+    config = EstimatorConfig(
+        tracker=TrackerConfig(max_corners=100), lam="auto", cv_block_s=0.3, cv_gap_s=0.3
+    )
     seen: list[set[int]] = []
+    in_fit: list[set[int]] = []
 
     def frames_seen(n: int) -> None:
-        # Frames only: "auto"'s cross-validation calls with 0 from the fit, which runs with
-        # the library's threads between the two loops.
-        if n:
-            seen.append(blas_threads())
+        (seen if n else in_fit).append(blas_threads())
 
     with threadpool_limits(limits=2, user_api="blas"):
         stream(clips, 1, config, progress=frames_seen)
@@ -50,3 +53,5 @@ def test_both_protocols_track_every_frame_on_one_blas_thread(tmp_path: Path) -> 
         assert blas_threads() == {2}
     assert n_stream > 0 and len(seen) > n_stream
     assert all(counts == {1} for counts in seen)
+    # The fit between the stream's two loops is one large job: the library's threads.
+    assert in_fit and all(counts == {2} for counts in in_fit)

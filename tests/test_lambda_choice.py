@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
@@ -36,12 +37,29 @@ def _series(seconds: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _choose(
-    features: np.ndarray, angle: np.ndarray, lam: float | Literal["auto"] = "auto"
+    features: np.ndarray,
+    angle: np.ndarray,
+    lam: float | Literal["auto"] = "auto",
+    tick: Callable[[], None] | None = None,
 ) -> LambdaChoice:
     return choose_lambda(
         features, angle, lam, COMMON_SCALE_LAMBDA, FS_HZ,
-        block_s=4.0, gap_s=4.0, keep_downdate=True, common_scale=True,
+        block_s=4.0, gap_s=4.0, keep_downdate=True, common_scale=True, tick=tick,
     )  # fmt: skip
+
+
+def _calibrator(lam: float | Literal["auto"], block_s: float) -> Calibrator:
+    """Two 5 s synthetic trials tracked; "auto" with blocks and gaps of `block_s`."""
+    config = EstimatorConfig(
+        tracker=TrackerConfig(max_corners=100, min_points=20, win_size_px=13, max_level=1),
+        lam=lam,
+        cv_block_s=block_s,
+        cv_gap_s=block_s,
+    )
+    calibrator = Calibrator(config)
+    for recording in (trial(0), trial(1)):
+        calibrator.add_recording(recording)
+    return calibrator
 
 
 def test_auto_is_h_block_cross_validation_with_the_period_as_block_and_gap() -> None:
@@ -80,18 +98,11 @@ def test_a_fixed_lambda_is_fitted_as_given() -> None:
     ("lam", "block_s", "chose"),
     [("auto", 1.0, "h-block"), ("auto", 4.0, "the scale's default"), (300.0, 1.0, "fixed")],
 )
-def test_the_calibrator_reports_how_it_chose(lam: float | str, block_s: float, chose: str) -> None:
-    """Two 5 s synthetic trials: 10 s is enough for 1 s blocks and gaps, not for 4 s ones."""
-    config = EstimatorConfig(
-        tracker=TrackerConfig(max_corners=100, min_points=20, win_size_px=13, max_level=1),
-        lam=lam,  # type: ignore[arg-type]
-        cv_block_s=block_s,
-        cv_gap_s=block_s,
-    )
-    calibrator = Calibrator(config)
-    for recording in (trial(0), trial(1)):
-        calibrator.add_recording(recording)
-    estimator = calibrator.fit(63.0)
+def test_the_calibrator_reports_how_it_chose(
+    lam: float | Literal["auto"], block_s: float, chose: str
+) -> None:
+    """10 s of calibration is enough for 1 s blocks and gaps, not for 4 s ones."""
+    estimator = _calibrator(lam, block_s).fit(63.0)
     assert estimator.lambda_choice.startswith(chose)
     assert (estimator.model.cv is not None) == (chose == "h-block")
 
@@ -105,32 +116,17 @@ def test_the_cross_validation_can_be_cancelled_from_its_tick() -> None:
     calibration runs a minute without frames to count, so it calls back as it goes."""
     features, angle = _series(30.0)
     ticks: list[int] = []
-    choose_lambda(
-        features, angle, "auto", COMMON_SCALE_LAMBDA, FS_HZ, block_s=4.0, gap_s=4.0,
-        keep_downdate=True, common_scale=True, tick=lambda: ticks.append(1),
-    )  # fmt: skip
+    _choose(features, angle, tick=lambda: ticks.append(1))
     assert ticks
 
     def cancel() -> None:
         raise _CancelledError
 
     with pytest.raises(_CancelledError):
-        choose_lambda(
-            features, angle, "auto", COMMON_SCALE_LAMBDA, FS_HZ, block_s=4.0, gap_s=4.0,
-            keep_downdate=True, common_scale=True, tick=cancel,
-        )  # fmt: skip
+        _choose(features, angle, tick=cancel)
 
 
 def test_the_calibrator_passes_its_progress_to_the_cross_validation() -> None:
-    config = EstimatorConfig(
-        tracker=TrackerConfig(max_corners=100, min_points=20, win_size_px=13, max_level=1),
-        lam="auto",
-        cv_block_s=1.0,
-        cv_gap_s=1.0,
-    )
-    calibrator = Calibrator(config)
-    for recording in (trial(0), trial(1)):
-        calibrator.add_recording(recording)
     counts: list[int] = []
-    estimator = calibrator.fit(63.0, progress=counts.append)
+    estimator = _calibrator("auto", 1.0).fit(63.0, progress=counts.append)
     assert estimator.lambda_choice.startswith("h-block") and counts and set(counts) == {0}

@@ -82,6 +82,19 @@ def test_within_trial_reports_each_trial(tmp_path: Path) -> None:
     assert result.rmse_deg < 1.5
 
 
+def test_within_trial_fits_on_the_configured_scale(tmp_path: Path) -> None:
+    """At one lambda, the common scale and the per-feature one are different fits (the
+    within-trial fit used to z-score each feature by its own whatever the config said)."""
+    clip = open_clip(moving_clip(tmp_path, "s0", n=200, seed=0))
+    estimates = {}
+    for common in (True, False):
+        config = dataclasses.replace(CONFIG, lam=300.0, common_scale=common)
+        result = within_trial([clip], config, period_s=None)
+        assert result.lam == 300.0
+        estimates[common] = result.clips[0].estimated_deg
+    assert np.max(np.abs(estimates[True] - estimates[False])) > 1e-3
+
+
 def test_slip_compensator_removes_a_slow_translation_and_keeps_fast_motion() -> None:
     from firmware_py.estimation.estimator import SlipCompensator
 

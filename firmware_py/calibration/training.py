@@ -61,9 +61,8 @@ class TrainingThresholds:
     points, seeds 0 and 1, calibrate on 2) the validation gave 1.6 and 1.1 deg, R^2
     0.998-0.999, 352-357 points kept; on the real clips (../shared/data/baxter-mg) 1.7 deg
     (passive), 4.1 and 5.0 deg (isokinetic 30 and 500 deg/s), R^2 0.95-0.99, 513-882 points
-    kept. The isometric clips, where the muscle
-    works while the angle stays put, gave 0.28 deg but R^2 -21: a model that learnt nothing
-    about the angle, which only R^2 catches.
+    kept. The isometric clips, where the muscle works while the angle stays put, gave 0.28 deg
+    but R^2 -21: a model that learnt nothing about the angle, which only R^2 catches.
 
     - `max_rmse_deg` 5: above every real split but the 500 deg/s stress case (5.02 deg: far
       faster than the guided 4 s sine); worse is sEMG territory (5-10 deg), not what an

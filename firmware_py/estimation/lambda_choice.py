@@ -14,7 +14,7 @@ bench.bench_lambda`, docs/ridge.md "Which lambda holds on later recordings"):
 So "auto" is h-block CV. It needs a calibration of at least twice the held-out span (block
 and both gaps: 24 s at the defaults), so that every fold still trains on half of it; the
 real clips of ../shared/data calibrate on 2-6 s, where no criterion tried held up (each
-summed 20-40 % worse than the default over twelve splits). A calibration that short gets the
+summed 21-40 % worse than the default over twelve splits). A calibration that short gets the
 scale's default lambda instead, and `LambdaChoice.how` says so.
 """
 
@@ -57,34 +57,29 @@ def choose_lambda(
     """Fit at `lam`, or for "auto" at the lambda h-block CV chooses (`default_lam` when the
     calibration is shorter than `cross_validation_span_s`). `tick` is called as the CV works
     through its blocks (it can take a minute): raise from it to cancel."""
-    if lam != "auto":
-        fixed = fit_ridge(
-            features, angles, lam, keep_downdate=keep_downdate, common_scale=common_scale
-        )
-        return LambdaChoice(fixed, "fixed")
-    n_frames = np.asarray(angles).shape[0]
-    needed_s = cross_validation_span_s(block_s, gap_s)
-    if n_frames / fs_hz < needed_s:
-        default = fit_ridge(
-            features, angles, default_lam, keep_downdate=keep_downdate, common_scale=common_scale
-        )
-        return LambdaChoice(
-            default,
+    how = "fixed"
+    if lam == "auto":
+        n_frames = np.asarray(angles).shape[0]
+        needed_s = cross_validation_span_s(block_s, gap_s)
+        if n_frames / fs_hz >= needed_s:
+            model = fit_ridge(
+                features,
+                angles,
+                "auto",
+                criterion="block",
+                block_frames=max(1, round(block_s * fs_hz)),
+                gap_frames=round(gap_s * fs_hz),
+                keep_downdate=keep_downdate,
+                common_scale=common_scale,
+                tick=tick,
+            )
+            how = f"h-block cross-validation ({block_s:g} s blocks, {gap_s:g} s gaps each side)"
+            return LambdaChoice(model, how)
+        lam = default_lam
+        how = (
             f"the scale's default; {n_frames / fs_hz:.1f} s of calibration is too short for "
             f"cross-validation in {block_s:g} s blocks with {gap_s:g} s gaps (needs "
-            f"{needed_s:g} s)",
+            f"{needed_s:g} s)"
         )
-    model = fit_ridge(
-        features,
-        angles,
-        "auto",
-        criterion="block",
-        block_frames=max(1, round(block_s * fs_hz)),
-        gap_frames=round(gap_s * fs_hz),
-        keep_downdate=keep_downdate,
-        common_scale=common_scale,
-        tick=tick,
-    )
-    return LambdaChoice(
-        model, f"h-block cross-validation ({block_s:g} s blocks, {gap_s:g} s gaps each side)"
-    )
+    model = fit_ridge(features, angles, lam, keep_downdate=keep_downdate, common_scale=common_scale)
+    return LambdaChoice(model, how)
