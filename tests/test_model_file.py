@@ -212,6 +212,7 @@ def test_a_version_2_file_reads_as_plain_point_features(
         (1, ("refresh_age_s", "refresh_min_agree")),
         (3, ("shift_free_keyframes", "max_register_distance_px")),
         (4, ("expire_age_s",)),
+        (5, ("register_rest_turns",)),
     ],
 )
 def test_an_older_file_reads_with_the_defaults_of_the_tracker_settings_it_lacked(
@@ -221,8 +222,9 @@ def test_an_older_file_reads_with_the_defaults_of_the_tracker_settings_it_lacked
     missing: tuple[str, ...],
 ) -> None:
     """Version 1 had no keyframe refresh, version 3 no shift-free keyframe distance and no
-    registration distance limit, version 4 no keyframe expiry: such files load with those
-    settings off, as they were tracked (expiry is on by default since version 5)."""
+    registration distance limit, version 4 no keyframe expiry, version 5 no rest after a
+    rejected registration: such files load with those settings off, as they were tracked
+    (expiry is on by default since version 5, the rest since version 6)."""
     path = _saved(calibrated, tmp_path)
 
     def without(header: dict[str, Any]) -> None:
@@ -231,9 +233,10 @@ def test_an_older_file_reads_with_the_defaults_of_the_tracker_settings_it_lacked
 
     _as_older_version(path, version, without)
     loaded = load_model(path)
-    tracked_without = {"expire_age_s": 0.0}  # on by default now, absent from older files
+    # On by default now, absent from older files.
+    tracked_without = {"expire_age_s": 0.0, "register_rest_turns": 0}
     for name in missing:
         assert getattr(loaded.tracker, name) == tracked_without.get(
             name, getattr(TrackerConfig(), name)
         )
-    assert TrackerConfig().expire_age_s > 0
+    assert TrackerConfig().expire_age_s > 0 and TrackerConfig().register_rest_turns > 0

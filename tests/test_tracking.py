@@ -132,6 +132,43 @@ def test_registration_against_a_keyframe_that_no_longer_matches_is_rejected() ->
     assert np.mean(moved_px[1.0] > 0.5) < 0.5 * np.mean(moved_px[0.0] > 0.5)
 
 
+def test_a_rejected_registration_rests_its_point_and_changes_nothing_by_it() -> None:
+    """With `register_rest_turns`, a point whose registration was rejected sits out that many
+    of its turns, then is tried again; a re-acquisition ends every rest at once. A rejected
+    registration leaves the frame-to-frame position, so resting one moves no point: the
+    tracker lands on the same points with fewer LK calls.
+
+    As in the test above, the scene stands still and keyframe 0 no longer matches it; a zero
+    tolerance rejects every registration that moves its point at all.
+    """
+    reference = texture(256)
+    trackers = {}
+    registered = {}
+    for rest in (0, 2):
+        config = TrackerConfig(
+            max_corners=200, border_px=30, max_disagreement_px=0.0, register_rest_turns=rest
+        )
+        tracker = PointTracker(reference, config)
+        tracker.learning = False
+        tracker.keyframes.images[0] = texture(256, seed=7)
+        registered[rest] = [tracker.update(reference).registered for _ in range(16)]
+        trackers[rest] = tracker
+    np.testing.assert_array_equal(trackers[2].points, trackers[0].points)
+    np.testing.assert_array_equal(trackers[2].healthy, trackers[0].healthy)
+    n_healthy = trackers[0].n_healthy
+    rejected = trackers[0].disagreements / 4  # per round of 4 frames, every point once
+    assert sum(registered[0][:4]) == n_healthy and rejected > 0.5 * n_healthy
+    # Round 1 tries every point; rounds 2 and 3 only those accepted; round 4 all again.
+    rounds = [sum(registered[2][k : k + 4]) for k in range(0, 16, 4)]
+    assert rounds[0] == rounds[3] == n_healthy
+    assert rounds[1] == rounds[2] < n_healthy - 0.5 * n_healthy
+    assert rounds[1] == pytest.approx(n_healthy - rejected, abs=0.05 * n_healthy)
+    # Re-acquired (from the stale keyframe, which loses a few points): every healthy point
+    # is tried in the next round, none rests.
+    healthy = trackers[2].reacquire(reference).n_healthy
+    assert sum(trackers[2].update(reference).registered for _ in range(4)) == healthy
+
+
 def test_a_full_keyframe_store_thins_itself_and_still_covers_late_postures() -> None:
     """Filling the store while calibrating doubles the spacing instead of freezing coverage."""
     reference = texture(256)

@@ -50,13 +50,13 @@ from .tracking import Keyframes, PointTracker, TrackerConfig
 FORMAT = "sonojoint-model"
 # 2: tracker refresh settings, Cholesky-form downdate; 3: field features and point cleaning;
 # 4: the tracker's shift-free keyframe distance and registration distance limit; 5: keyframe
-# expiry (docs/formats.md).
-VERSION = 5
+# expiry; 6: the registration's rest after a rejection (docs/formats.md).
+VERSION = 6
 
 
 # Tracker settings whose default is on but that files of older versions were tracked without:
 # such a file reads with them off, so that a model runs as it was calibrated.
-_TRACKED_WITHOUT: dict[str, Any] = {"expire_age_s": 0.0}
+_TRACKED_WITHOUT: dict[str, Any] = {"expire_age_s": 0.0, "register_rest_turns": 0}
 
 
 class ModelFileError(SonojointError):

@@ -21,7 +21,9 @@ when LK loses them or when they leave the image. A registration that disagrees w
 frame-to-frame tracking by more than `max_disagreement_px` is rejected (the keyframe may just be
 too far from this posture) and counted in `disagreements`: the cheap stand-in for a full
 forward–backward check, which would double the cost of a frame and, on strong contractions,
-loses most points (bench/README.md).
+loses most points (bench/README.md). A rejected point then sits out its next
+`register_rest_turns` turns: rejections repeat, and a registration bound to be rejected is the
+dearest LK call of a frame while it changes nothing.
 """
 
 from __future__ import annotations
@@ -58,6 +60,11 @@ class TrackerConfig:
     register_level: int = 1  # pyramid levels for registration (it starts close)
     register_iterations: int = 30  # LK iterations for registration (cost: it rarely converges)
     max_disagreement_px: float = 3.0  # registration vs frame-to-frame beyond this: rejected
+    # A point whose registration was rejected sits out this many of its next turns (0 = never).
+    # A rejection repeats: on the real clips 91 % of the points rejected at one turn were
+    # rejected at the next, so those LK calls change nothing and cost the most (they rarely
+    # converge). A point retries after its rest, and at once after a re-acquisition.
+    register_rest_turns: int = 3
     # A registration whose correction strays more than this (px, either axis) from the median
     # correction of the points registered with it is rejected too (0 = off). Real drift moves
     # neighbouring points alike; a keyframe that no longer matches sends each point to a false
@@ -276,6 +283,8 @@ class PointTracker:
         self.points = keyframes.points[0].copy()
         self.n_points = len(self.points)
         self.healthy: BoolArray = np.ones(self.n_points, dtype=bool)
+        # Turns each point still sits out after a rejected registration (register_rest_turns).
+        self._rest_turns = np.zeros(self.n_points, dtype=np.int16)
         self.learning = True  # while calibrating, new keyframes may be added
         self._previous = self.reference
         self._previous_t_s = t_s
@@ -349,6 +358,7 @@ class PointTracker:
         moved, ok = self._lk_pass(self.keyframes.images[index], frame, self.keyframes.points[index])
         self.points = moved
         self.healthy = ok & self._inside(moved)
+        self._rest_turns[:] = 0
         self._previous = frame
         self._pending = None  # every point was just found from a keyframe: nothing to register
         return TrackStep(self.n_healthy, index, True, self.n_points)
@@ -420,6 +430,9 @@ class PointTracker:
         elif registering:
             share = np.arange(self._frame_index % c.register_share, self.n_points, c.register_share)
             share = share[healthy[share]]
+            resting = self._rest_turns[share] > 0
+            self._rest_turns[share[resting]] -= 1
+            share = share[~resting]
             if len(share):
                 registered = len(share)
                 target, ok_reg = self._register(index, frame, share, moved[share])
@@ -432,6 +445,7 @@ class PointTracker:
                 # Disagreement is not a loss: the keyframe may just be too far from this
                 # posture for LK to reach. Keep the frame-to-frame position then.
                 moved[share[agree]] = target[agree]
+                self._rest_turns[share[~agree]] = c.register_rest_turns
                 n_agree = int(agree.sum())
                 self.disagreements += len(share) - n_agree
                 agreed = n_agree >= c.refresh_min_agree * len(share)
