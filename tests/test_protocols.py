@@ -95,6 +95,23 @@ def test_within_trial_fits_on_the_configured_scale(tmp_path: Path) -> None:
     assert np.max(np.abs(estimates[True] - estimates[False])) > 1e-3
 
 
+def test_within_trial_auto_chooses_lambda_as_the_calibration_does(tmp_path: Path) -> None:
+    """ "auto" inside each trial is the calibration's h-block CV (lambda_choice.py), not
+    leave-one-frame-out; a training span too short for its blocks gets the scale's default,
+    and the result says which happened. The CV ticks the progress callback (to cancel)."""
+    clip = open_clip(moving_clip(tmp_path, "a0", n=200, seed=0))  # 160 training frames
+    short_blocks = dataclasses.replace(CONFIG, lam="auto", cv_block_s=0.3, cv_gap_s=0.3)
+    ticks: list[int] = []
+    chosen = within_trial([clip], short_blocks, period_s=None, progress=ticks.append)
+    assert str(chosen.extra["lambda_choice"]).startswith("h-block cross-validation (0.3 s")
+    assert 0 in ticks
+    default = within_trial([clip], dataclasses.replace(CONFIG, lam="auto"), period_s=None)
+    assert str(default.extra["lambda_choice"]).startswith("the scale's default")
+    assert default.lam == CONFIG.default_lambda
+    fixed = within_trial([clip], dataclasses.replace(CONFIG, lam=30.0), period_s=None)
+    assert fixed.extra["lambda_choice"] == "fixed" and fixed.lam == 30.0
+
+
 def test_slip_compensator_removes_a_slow_translation_and_keeps_fast_motion() -> None:
     from firmware_py.estimation.estimator import SlipCompensator
 

@@ -56,6 +56,8 @@ def test_calibrates_on_all_but_the_last_trial_and_validates_on_it(good: Training
     # Lambda chosen by cross-validation, from the default grid (10 would be the fixed default).
     assert good.model.ridge.lam in default_lambda_grid()
     assert good.summary()["lambda"] == good.model.ridge.lam == good.stream.lam
+    # The paper's table is fitted at the model's lambda (one cross-validation, the model's).
+    assert good.within_trial is not None and good.within_trial.lam == good.model.ridge.lam
 
 
 def test_training_results_travel_with_the_model_as_json(good: TrainingReport) -> None:

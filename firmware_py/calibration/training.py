@@ -292,8 +292,6 @@ def train(
     period = _period_of(recordings, period_s)
     if period is not None:  # "auto" holds out whole movement periods (lambda_choice.py)
         config = dataclasses.replace(config, cv_block_s=period, cv_gap_s=period)
-    paper, rows = _within_trial_rows(recordings, config, period, progress)
-
     if n_used == 0:
         parts = _single_trial_split(recordings[0], period)
         online, estimator = stream(parts, 1, config, progress)
@@ -301,6 +299,10 @@ def train(
     else:
         online, estimator = stream(on_one_clock(recordings), n_used, config, progress)
         trained_on = [r.name for r in recordings[:n_used]]
+    # The paper's table at the model's lambda: one cross-validation (the model's) instead of
+    # one per trial, and the rows say how the lambda the device will run does on each trial.
+    at_model_lambda = dataclasses.replace(config, lam=estimator.model.lam)
+    paper, rows = _within_trial_rows(recordings, at_model_lambda, period, progress)
 
     report = TrainingReport(
         rows,

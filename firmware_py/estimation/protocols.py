@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -23,9 +24,9 @@ from hal.errors import InputError
 from ..cores import one_blas_thread, with_one_blas_thread
 from .estimator import Calibrator, Estimator, EstimatorConfig, calibration_features
 from .filters import FilterConfig, filter_offline
+from .lambda_choice import choose_lambda
 from .metrics import r2, rmse
 from .recording import Recording
-from .ridge import fit_ridge
 from .tracking import PointTracker
 
 FloatArray = npt.NDArray[np.float64]
@@ -183,6 +184,8 @@ def within_trial(
     found: list[int] = []
     kept_counts: list[int] = []
     lams: list[float] = []
+    choices: list[str] = []
+    tick = None if progress is None else functools.partial(progress, 0)
     for recording in recordings:
         points, kept, n_found = track_recording(recording, config, progress)
         if int(kept.sum()) < config.min_kept_points:
@@ -193,7 +196,23 @@ def within_trial(
         x = filter_offline(features[keep], zerophase, fs)
         y = filter_offline(recording.angle_deg[keep], zerophase, fs)
         train, validation = split_train_validation(int(keep.sum()))
-        model = fit_ridge(x[train], y[train], config.ridge_lambda, common_scale=config.common_scale)
+        # "auto" as the calibration chooses (lambda_choice.py): h-block CV on the training
+        # frames, or the scale's default where they are too short for its blocks.
+        choice = choose_lambda(
+            x[train],
+            y[train],
+            config.ridge_lambda,
+            config.default_lambda,
+            fs,
+            block_s=config.cv_block_s,
+            gap_s=config.cv_gap_s,
+            keep_downdate=False,
+            common_scale=config.common_scale,
+            tick=tick,
+        )
+        model = choice.model
+        if choice.how not in choices:
+            choices.append(choice.how)
         measured = recording.angle_deg[keep][validation]
         results.append(
             ClipResult(
@@ -218,6 +237,7 @@ def within_trial(
         float(np.median(lams)),
         n_frames / elapsed,
         zerophase.describe(),
+        {"lambda_choice": "; ".join(choices)},
         features=config.describe_features(),
     )
 

@@ -112,9 +112,9 @@ def add_parser(subparsers: Any) -> None:
         "--lam",
         type=parse_lambda,
         default=None,
-        help=f"ridge lambda, or 'auto' (with --calibrate: h-block cross-validation, 4 s blocks "
-        f"and gaps, or the default below on a calibration under 24 s; with --within-trial: "
-        f"leave-one-frame-out); default {COMMON_SCALE_LAMBDA:g} on the common scale, "
+        help=f"ridge lambda, or 'auto' (h-block cross-validation, 4 s blocks and gaps, on the "
+        f"calibration, or with --within-trial on each trial's training frames; the default "
+        f"below where those are under 24 s); default {COMMON_SCALE_LAMBDA:g} on the common scale, "
         f"{PAPER_LAMBDA:g} (the paper's) with --no-common-scale",
     )
     p.add_argument(
