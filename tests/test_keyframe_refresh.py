@@ -118,9 +118,8 @@ def test_refresh_keeps_points_nearer_their_tissue_while_speckle_renews() -> None
         _tissue_error_px(0.0),
         _tissue_error_px(4.0),
     )
-    # Measured: 1.95 px without, 1.57 px with; 2342 and 142 registrations rejected (with
-    # the default rest after a rejection; without it, 1.84 and 1.34 px, 5012 and 185).
-    assert with_refresh < 0.85 * without
+    # Measured: 1.84 px without, 1.34 px with; 5012 and 185 registrations rejected.
+    assert with_refresh < 0.8 * without
     assert rejected_with < 0.1 * rejected_without
 
 

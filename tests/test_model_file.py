@@ -224,7 +224,7 @@ def test_an_older_file_reads_with_the_defaults_of_the_tracker_settings_it_lacked
     """Version 1 had no keyframe refresh, version 3 no shift-free keyframe distance and no
     registration distance limit, version 4 no keyframe expiry, version 5 no rest after a
     rejected registration: such files load with those settings off, as they were tracked
-    (expiry is on by default since version 5, the rest since version 6)."""
+    (expiry is on by default since version 5; the rest of version 6 is opt-in)."""
     path = _saved(calibrated, tmp_path)
 
     def without(header: dict[str, Any]) -> None:
@@ -233,10 +233,10 @@ def test_an_older_file_reads_with_the_defaults_of_the_tracker_settings_it_lacked
 
     _as_older_version(path, version, without)
     loaded = load_model(path)
-    # On by default now, absent from older files.
+    # Absent from older files, which were tracked with them off (expiry is on by default now).
     tracked_without = {"expire_age_s": 0.0, "register_rest_turns": 0}
     for name in missing:
         assert getattr(loaded.tracker, name) == tracked_without.get(
             name, getattr(TrackerConfig(), name)
         )
-    assert TrackerConfig().expire_age_s > 0 and TrackerConfig().register_rest_turns > 0
+    assert TrackerConfig().expire_age_s > 0

@@ -21,8 +21,8 @@ when LK loses them or when they leave the image. A registration that disagrees w
 frame-to-frame tracking by more than `max_disagreement_px` is rejected (the keyframe may just be
 too far from this posture) and counted in `disagreements`: the cheap stand-in for a full
 forward–backward check, which would double the cost of a frame and, on strong contractions,
-loses most points (bench/README.md). A rejected point then sits out its next
-`register_rest_turns` turns: rejections repeat, and a registration bound to be rejected is the
+loses most points (bench/README.md). With `register_rest_turns` a rejected point then sits out
+that many turns (opt-in): rejections repeat, and a registration bound to be rejected is the
 dearest LK call of a frame while it changes nothing.
 """
 
@@ -63,8 +63,10 @@ class TrackerConfig:
     # A point whose registration was rejected sits out this many of its next turns (0 = never).
     # A rejection repeats: on the real clips 91 % of the points rejected at one turn were
     # rejected at the next, so those LK calls change nothing and cost the most (they rarely
-    # converge). A point retries after its rest, and at once after a re-acquisition.
-    register_rest_turns: int = 3
+    # converge). A point retries after its rest, and at once after a re-acquisition. Off by
+    # default: 3 saves a third of registration on real frames, but one simulated 10-minute
+    # session of five drifted with it (docs/drift.md, "A rejected point rests").
+    register_rest_turns: int = 0
     # A registration whose correction strays more than this (px, either axis) from the median
     # correction of the points registered with it is rejected too (0 = off). Real drift moves
     # neighbouring points alike; a keyframe that no longer matches sends each point to a false
