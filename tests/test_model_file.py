@@ -233,8 +233,7 @@ def test_an_older_file_reads_with_the_defaults_of_the_tracker_settings_it_lacked
 
     _as_older_version(path, version, without)
     loaded = load_model(path)
-    # Absent from older files, which were tracked with them off (expiry is on by default now).
-    tracked_without = {"expire_age_s": 0.0, "register_rest_turns": 0}
+    tracked_without = {"expire_age_s": 0.0}  # on by default now, absent from older files
     for name in missing:
         assert getattr(loaded.tracker, name) == tracked_without.get(
             name, getattr(TrackerConfig(), name)

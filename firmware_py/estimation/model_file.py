@@ -56,7 +56,7 @@ VERSION = 6
 
 # Tracker settings whose default is on but that files of older versions were tracked without:
 # such a file reads with them off, so that a model runs as it was calibrated.
-_TRACKED_WITHOUT: dict[str, Any] = {"expire_age_s": 0.0, "register_rest_turns": 0}
+_TRACKED_WITHOUT: dict[str, Any] = {"expire_age_s": 0.0}
 
 
 class ModelFileError(SonojointError):

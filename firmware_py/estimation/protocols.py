@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import functools
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -185,7 +184,7 @@ def within_trial(
     kept_counts: list[int] = []
     lams: list[float] = []
     choices: list[str] = []
-    tick = None if progress is None else functools.partial(progress, 0)
+    tick = None if progress is None else lambda: progress(0)
     for recording in recordings:
         points, kept, n_found = track_recording(recording, config, progress)
         if int(kept.sum()) < config.min_kept_points:

@@ -432,9 +432,10 @@ class PointTracker:
         elif registering:
             share = np.arange(self._frame_index % c.register_share, self.n_points, c.register_share)
             share = share[healthy[share]]
-            resting = self._rest_turns[share] > 0
-            self._rest_turns[share[resting]] -= 1
-            share = share[~resting]
+            if c.register_rest_turns > 0:  # off by default: no per-frame work for it then
+                resting = self._rest_turns[share] > 0
+                self._rest_turns[share[resting]] -= 1
+                share = share[~resting]
             if len(share):
                 registered = len(share)
                 target, ok_reg = self._register(index, frame, share, moved[share])
@@ -447,7 +448,8 @@ class PointTracker:
                 # Disagreement is not a loss: the keyframe may just be too far from this
                 # posture for LK to reach. Keep the frame-to-frame position then.
                 moved[share[agree]] = target[agree]
-                self._rest_turns[share[~agree]] = c.register_rest_turns
+                if c.register_rest_turns > 0:
+                    self._rest_turns[share[~agree]] = c.register_rest_turns
                 n_agree = int(agree.sum())
                 self.disagreements += len(share) - n_agree
                 agreed = n_agree >= c.refresh_min_agree * len(share)
