@@ -29,14 +29,14 @@ import errno
 import time
 from dataclasses import asdict, dataclass, field
 from enum import Enum
-from types import TracebackType
-from typing import Any, NoReturn, Self
+from typing import Any, NoReturn
 
 import can
 
 from . import can_wire as wire
 from .device import ClockNs
 from .errors import DeviceError, DeviceNotFoundError, InputError
+from .lifecycle import Closeable
 
 
 class CanLinkError(DeviceError):
@@ -160,7 +160,7 @@ def _is_timeout_error(e: can.CanError) -> bool:
     )
 
 
-class CanLink:
+class CanLink(Closeable):
     """Sends what the firmware has to say; counts and raises whatever goes wrong."""
 
     def __init__(
@@ -206,18 +206,6 @@ class CanLink:
         if self._owns_bus and self._bus is not None:
             self._bus.shutdown()
             self._bus = None
-
-    def __enter__(self) -> Self:
-        self.open()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     @property
     def bus(self) -> can.BusABC:

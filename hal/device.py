@@ -9,13 +9,13 @@ integers that a driver bumps; nothing here allocates per sample.
 from __future__ import annotations
 
 import time
-from abc import ABC, abstractmethod
+from abc import abstractmethod
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from types import TracebackType
-from typing import ClassVar, Generic, Self, TypeVar
+from typing import ClassVar, Generic, TypeVar
 
 from .errors import DeviceError
+from .lifecycle import Closeable
 from .types import AngleSample, Frame
 
 T = TypeVar("T")
@@ -62,7 +62,7 @@ class DeviceInfo:
     settings: dict[str, float] = field(default_factory=dict)
 
 
-class Device(ABC, Generic[T]):
+class Device(Closeable, Generic[T]):
     """Base class of every source of samples (probe, goniometer, video file).
 
     Life cycle: `open()` -> `start()` -> `read(timeout_s)`... -> `stop()` -> `close()`; as a
@@ -139,18 +139,6 @@ class Device(ABC, Generic[T]):
 
     @abstractmethod
     def _read(self, timeout_s: float) -> T: ...
-
-    def __enter__(self) -> Self:
-        self.open()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
 
 class ProbeSource(Device[Frame]):

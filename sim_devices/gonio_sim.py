@@ -28,6 +28,7 @@ import serial
 
 from hal import gonio_wire as wire
 from hal.calibration import GoniometerCalibration
+from hal.lifecycle import Closeable
 from sim_devices.clock import SimClock
 
 FloatArray = npt.NDArray[np.float64]
@@ -342,7 +343,7 @@ _BAUD_OF_SPEED = {
 }
 
 
-class PtyGoniometer:
+class PtyGoniometer(Closeable):
     """The adapter on a pty, in real time: open `path` with pyserial like a real USB-serial port.
 
     The driver's baud rate is read off the pty's termios (master and slave share them), so a
@@ -416,12 +417,6 @@ class PtyGoniometer:
         if self._slave >= 0:
             os.close(self._slave)
             self._slave = -1
-
-    def __enter__(self) -> PtyGoniometer:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 # -- transport: a pyserial URL --------------------------------------------------------------

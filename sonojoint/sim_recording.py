@@ -12,10 +12,10 @@ listener, so that the simulated wrist follows the trials the screen shows.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from types import TracebackType
 
 from hal import usb_wire
 from hal.goniometer import Goniometer, GoniometerConfig
+from hal.lifecycle import Closeable
 from hal.telemed import TelemedConfig, TelemedProbe
 from sim_devices.gonio_sim import PtyGoniometer
 from sim_devices.participant import ParticipantConfig
@@ -23,7 +23,7 @@ from sim_devices.session import DEFAULT_HEIGHT_PX, SimulatedSession, phantom_con
 
 
 @dataclass
-class SimRig:
+class SimRig(Closeable):
     session: SimulatedSession
     probe: TelemedProbe
     goniometer: Goniometer
@@ -36,17 +36,6 @@ class SimRig:
         self.probe.close()
         self.goniometer.close()
         self.pty.close()
-
-    def __enter__(self) -> SimRig:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
 
 def sim_rig(seed: int = 0, speed: float = 1.0, height_px: int = DEFAULT_HEIGHT_PX) -> SimRig:

@@ -56,6 +56,8 @@ class TrackerConfig:
     min_points: int = 50  # fewer than this found on the reference: refuse to calibrate
     win_size_px: int = 21  # LK window
     max_level: int = 3  # LK pyramid levels above the base
+    # LK stops a point once its update is under this (px). OpenCV's default is 0.01.
+    lk_epsilon_px: float = 0.01
     register_share: int = 4  # each frame, 1/register_share of the points are re-registered
     register_level: int = 1  # pyramid levels for registration (it starts close)
     register_iterations: int = 30  # LK iterations for registration (cost: it rarely converges)
@@ -303,11 +305,11 @@ class PointTracker:
         self._register_criteria = (
             cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
             config.register_iterations,
-            0.01,
+            config.lk_epsilon_px,
         )
         self._lk: dict[str, Any] = {
             "winSize": (config.win_size_px, config.win_size_px),
-            "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01),
+            "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, config.lk_epsilon_px),
         }
 
     @property
