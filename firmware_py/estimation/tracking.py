@@ -44,6 +44,13 @@ BoolArray = npt.NDArray[np.bool_]
 THUMB_SIZE = 48  # side of the thumbnails used to pick a keyframe by appearance
 
 
+# LK stops a point once its update is under this (px): OpenCV's default. Looser is cheaper but
+# biased (each stop falls short along the motion, and frame-to-frame tracking adds the
+# shortfalls up): 0.03 and 0.05 cut the frame-to-frame pass by 11 and 15 % and cost 2.1 and
+# 2.3 deg over the 12 real splits; 0.005 and 0.002 cost 7 and 12 % and were level (docs/drift.md).
+LK_EPSILON_PX = 0.01
+
+
 @dataclass(frozen=True)
 class TrackerConfig:
     """Tracking parameters; defaults chosen on the simulator and the baxter-mg clips together."""
@@ -56,8 +63,6 @@ class TrackerConfig:
     min_points: int = 50  # fewer than this found on the reference: refuse to calibrate
     win_size_px: int = 21  # LK window
     max_level: int = 3  # LK pyramid levels above the base
-    # LK stops a point once its update is under this (px). OpenCV's default is 0.01.
-    lk_epsilon_px: float = 0.01
     register_share: int = 4  # each frame, 1/register_share of the points are re-registered
     register_level: int = 1  # pyramid levels for registration (it starts close)
     register_iterations: int = 30  # LK iterations for registration (cost: it rarely converges)
@@ -305,11 +310,11 @@ class PointTracker:
         self._register_criteria = (
             cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
             config.register_iterations,
-            config.lk_epsilon_px,
+            LK_EPSILON_PX,
         )
         self._lk: dict[str, Any] = {
             "winSize": (config.win_size_px, config.win_size_px),
-            "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, config.lk_epsilon_px),
+            "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, LK_EPSILON_PX),
         }
 
     @property
