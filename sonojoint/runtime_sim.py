@@ -36,11 +36,15 @@ Truth = Callable[[Frame], float]
 
 
 class ImageFaults:
-    """Between the phantom and the simulated bridge: frames can be made blank or frozen.
+    """Between the phantom and the simulated bridge: frames can be made blank, frozen or shadowed.
 
     `mode` None passes the phantom through; "blank" sends a black image with a little noise
-    (probe lifted: no echo); "frozen" repeats the last image byte for byte (a hung bridge).
+    (probe lifted: no echo); "frozen" repeats the last image byte for byte (a hung bridge);
+    "shadow" keeps the top `SHADOW_KEEP` of the rows and blanks the rest (gel gone from under
+    most of the probe face): the image is not blank, but most tracked points lose their texture.
     """
+
+    SHADOW_KEEP = 0.2
 
     def __init__(self, image_at: Callable[[float], GreyImage]) -> None:
         self.image_at = image_at
@@ -54,6 +58,11 @@ class ImageFaults:
         image = self.image_at(t_s)
         if self.mode == "blank":
             image = self._rng.integers(0, 3, image.shape, dtype=np.uint8)
+        elif self.mode == "shadow":
+            image = image.copy()
+            below = round(self.SHADOW_KEEP * image.shape[0])
+            dark = image[below:]
+            dark[:] = self._rng.integers(0, 3, dark.shape, dtype=np.uint8)
         self._last = image
         return image
 

@@ -160,7 +160,13 @@ def test_the_angle_leaves_before_the_frames_drift_control(rig_factory: Callable[
 
 @pytest.mark.parametrize(
     ("mode", "code"),
-    [("frozen", ErrorCode.IMAGE_BLANK_OR_FROZEN), ("blank", ErrorCode.IMAGE_BLANK_OR_FROZEN)],
+    [
+        ("frozen", ErrorCode.IMAGE_BLANK_OR_FROZEN),
+        ("blank", ErrorCode.IMAGE_BLANK_OR_FROZEN),
+        # Most of the view without echo, the rest as before: not a blank image (that would be
+        # reported first), but most points lost; the loop re-acquires them once it is back.
+        ("shadow", ErrorCode.TOO_FEW_POINTS),
+    ],
 )
 def test_image_faults_degrade_within_3_frames_and_recover(
     rig_factory: Callable[..., Rig], mode: str, code: ErrorCode
@@ -187,6 +193,12 @@ def test_image_faults_degrade_within_3_frames_and_recover(
     assert transition is not None and transition.fault_code is ErrorCode.NO_ERROR
     assert (0, int(State.RUNNING)) in faults_after(rig, its[r].t_s)
     assert rig.exo.node.engaged  # the exoskeleton came back after the recovery
+    if code is ErrorCode.TOO_FEW_POINTS:
+        assert not any(it.health.blank for it in its[61 : k + 1])
+        during, back = its[k].estimate, its[r].estimate
+        assert during is not None and during.n_healthy < rig.loop.n_kept / 2
+        assert back is not None and back.n_healthy > 0.9 * rig.loop.n_kept
+        assert rig.loop.stats.reacquisitions > 0
     assert_safe(rig)
 
 
