@@ -177,11 +177,17 @@ def test_saved_model_gets_the_umask_mode_not_mkstemps_0600(
     assert stat.S_IMODE(path.stat().st_mode) == 0o640
 
 
-def _as_older_version(path: Path, version: int, edit: Callable[[dict[str, Any]], None]) -> None:
+def _as_older_version(
+    path: Path,
+    version: int,
+    edit: Callable[[dict[str, Any]], None],
+    drop_arrays: tuple[str, ...] = (),
+) -> None:
     """Rewrite a saved model as an older version would have written it: `edit` removes from
-    the header what that version did not have, and the checksum is made to match again."""
+    the header what that version did not have (and `drop_arrays` its arrays), and the
+    checksum is made to match again."""
     with np.load(path) as archive:
-        arrays = {name: archive[name] for name in archive.files}
+        arrays = {name: archive[name] for name in archive.files if name not in drop_arrays}
     header = json.loads(arrays.pop("header").tobytes())
     del header["sha256"]
     header["version"] = version
@@ -189,6 +195,31 @@ def _as_older_version(path: Path, version: int, edit: Callable[[dict[str, Any]],
     header["sha256"] = _digest(arrays, header)
     arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
     np.savez(path, **arrays)
+
+
+def test_the_quality_reference_round_trips_and_a_version_6_file_has_none(
+    calibrated: tuple[Estimator, list[np.ndarray]], tmp_path: Path
+) -> None:
+    """Version 7 stores what calibration looked like (quality.py); a version 6 file lacks it,
+    and its estimates carry no quality (the loop then sends the healthy share, as before)."""
+    estimator, frames = calibrated
+    reference = estimator.quality_reference
+    assert reference is not None and reference.lk_residual > 0
+    path = _saved(calibrated, tmp_path)
+    loaded = load_model(path).quality_reference
+    assert loaded is not None and loaded.lk_residual == reference.lk_residual
+    np.testing.assert_array_equal(loaded.feature_low, reference.feature_low)
+    np.testing.assert_array_equal(loaded.feature_high, reference.feature_high)
+
+    def without_quality(header: dict[str, Any]) -> None:
+        del header["quality_lk_residual"]
+
+    _as_older_version(path, 6, without_quality, ("quality.feature_low", "quality.feature_high"))
+    older = load_model(path)
+    assert older.quality_reference is None
+    live = older.to_estimator()
+    live.tracker.reacquire(frames[0])
+    assert live.step(frames[1]).quality is None
 
 
 def test_a_version_2_file_reads_as_plain_point_features(

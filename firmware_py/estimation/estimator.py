@@ -21,6 +21,7 @@ from hal.types import GreyImage
 from .field import DisplacementField, FieldConfig
 from .filters import CausalFilter, FilterConfig
 from .lambda_choice import choose_lambda
+from .quality import Quality, QualityReference
 from .recording import Recording
 from .ridge import DEFAULT_LAMBDA as RIDGE_DEFAULT_LAMBDA
 from .ridge import RidgeModel
@@ -207,6 +208,7 @@ class Calibrator:
     tracker: PointTracker | None = None
     points: list[npt.NDArray[np.float32]] = dataclasses.field(default_factory=list)
     angles: list[float] = dataclasses.field(default_factory=list)
+    lk_residuals: list[float] = dataclasses.field(default_factory=list)  # each frame's (quality.py)
     _always_healthy: BoolArray | None = None
     _calibration_keyframes: Keyframes | None = None  # the store as the first fit found it
 
@@ -222,6 +224,7 @@ class Calibrator:
         self._always_healthy &= self.tracker.healthy
         self.points.append(self.tracker.points.copy())
         self.angles.append(angle_deg)
+        self.lk_residuals.append(self.tracker.lk_residual)
         return self.tracker.n_healthy
 
     def add_recording(
@@ -301,6 +304,7 @@ class Calibrator:
             reference,
             field,
             config.features,
+            QualityReference.from_calibration(np.asarray(self.lk_residuals), features),
         )
         if self._calibration_keyframes is None:  # one copy for every model of this calibration
             self._calibration_keyframes = self.tracker.keyframes.copy()
@@ -314,6 +318,7 @@ class Estimate:
     angle_deg: float
     n_healthy: int
     reacquired: bool
+    quality: Quality | None = None  # None: the model has no quality reference (older files)
 
 
 class Estimator:
@@ -331,12 +336,14 @@ class Estimator:
         relative_reference: FloatArray | None = None,
         field: DisplacementField | None = None,
         feature_kind: FeatureKind = "points",
+        quality_reference: QualityReference | None = None,
     ) -> None:
         """`relative_reference`: (kept, 2) calibration mean positions of the kept points, so
         that relative features take the common translation from the healthy points only; None
         (model files written before it existed) subtracts the mean of all kept points.
         `field`: the robust displacement field: the features if `feature_kind` is "field",
-        else the point cleaning (None: none)."""
+        else the point cleaning (None: none). `quality_reference`: what calibration looked like,
+        to judge each estimate's quality against (quality.py; None: no quality reported)."""
         if filter_config.kind == "zerophase":
             raise ValueError("a zero-phase filter needs the future: it cannot run online")
         self.tracker = tracker
@@ -350,6 +357,7 @@ class Estimator:
         self.slip = slip
         self.field = field
         self.feature_kind: FeatureKind = feature_kind
+        self.quality_reference = quality_reference
         # The model in use: `model` refit without the kept points that are currently lost, by
         # the exact ridge downdate (no calibration data needed), redone only when that set
         # changes. A lost point's frozen coordinate would otherwise bias every estimate.
@@ -401,7 +409,15 @@ class Estimator:
             points = points.copy()
             points[self.kept] = self.slip.correct(points[self.kept].astype(np.float64))
         healthy = self.tracker.healthy[self.kept]
+        n_healthy = int(np.count_nonzero(healthy))
         features = self.features(points[self.kept].astype(np.float64), healthy)
+        quality = None
+        if self.quality_reference is not None:
+            # Point features: the lost points' (frozen) coordinates are not in use.
+            in_use = np.repeat(healthy, 2) if self.feature_kind == "points" else None
+            quality = self.quality_reference.judge(
+                n_healthy, len(healthy), self.tracker.lk_residual, features, in_use
+            )
         lost = ~healthy
         if self.feature_kind == "points" and not np.array_equal(lost, self._active_lost):
             self._active = self._model_without(lost)
@@ -413,7 +429,7 @@ class Estimator:
             if self._filter is None:
                 self._filter = CausalFilter(self.filter_config.sos(self.fs_hz), (), angle)
             angle = self._filter.step(angle)
-        return Estimate(angle, int(healthy.sum()), reacquired)
+        return Estimate(angle, n_healthy, reacquired, quality)
 
     def features(self, kept_points: FloatArray, healthy: BoolArray) -> FloatArray:
         """The model's input from the kept points' positions and health (`estimate` uses it).

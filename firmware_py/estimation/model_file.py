@@ -14,6 +14,9 @@ Layout: an uncompressed-or-deflated NumPy `.npz` archive (a zip of `.npy` arrays
   healthy points only; files without it subtract the mean of all kept points);
 - `slip_centre`: (2,) float64, the calibration's mean point position, when slip compensation
   is on (its time constant, in frames, is in the header).
+- `quality.feature_low`, `quality.feature_high`: (features,) float64, the range of each feature
+  over the calibration with its margins (quality.py; its typical LK residual is the header's
+  `quality_lk_residual`). Files before version 7 have none.
 
 The header's `features` ("points" or "field") and `field` (the `FieldConfig`, or null) say how
 the points become the regression's input; the field's reference is `relative_reference`.
@@ -29,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import tempfile
 import zipfile
@@ -44,14 +48,15 @@ from hal.errors import SonojointError
 from .estimator import Estimator, FeatureKind, SlipCompensator
 from .field import DisplacementField, FieldConfig
 from .filters import FilterConfig
+from .quality import QualityReference
 from .ridge import RidgeModel
 from .tracking import Keyframes, PointTracker, TrackerConfig
 
 FORMAT = "sonojoint-model"
 # 2: tracker refresh settings, Cholesky-form downdate; 3: field features and point cleaning;
 # 4: the tracker's shift-free keyframe distance and registration distance limit; 5: keyframe
-# expiry; 6: the registration's rest after a rejection (docs/formats.md).
-VERSION = 6
+# expiry; 6: the registration's rest after a rejection; 7: the quality reference (docs/formats.md).
+VERSION = 7
 
 
 # Tracker settings whose default is on but that files of older versions were tracked without:
@@ -78,6 +83,7 @@ class SavedModel:
     relative_reference: npt.NDArray[np.float64] | None = None
     features: FeatureKind = "points"
     field: FieldConfig | None = None  # the robust field's settings, if the model uses one
+    quality_reference: QualityReference | None = None  # None in files before version 7
 
     @classmethod
     def from_estimator(cls, estimator: Estimator, metadata: dict[str, Any]) -> SavedModel:
@@ -99,6 +105,7 @@ class SavedModel:
             estimator.relative_reference,
             estimator.feature_kind,
             None if estimator.field is None else estimator.field.config,
+            estimator.quality_reference,
         )
 
     def to_estimator(self) -> Estimator:
@@ -123,6 +130,7 @@ class SavedModel:
             self.relative_reference,
             field,
             self.features,
+            self.quality_reference,
         )
 
 
@@ -155,6 +163,10 @@ def save_model(path: Path | str, model: SavedModel) -> None:
         arrays["slip_centre"] = model.slip_centre
     if model.relative_reference is not None:
         arrays["relative_reference"] = model.relative_reference
+    quality = model.quality_reference
+    if quality is not None:
+        arrays["quality.feature_low"] = quality.feature_low
+        arrays["quality.feature_high"] = quality.feature_high
     header: dict[str, Any] = {
         "format": FORMAT,
         "version": VERSION,
@@ -165,6 +177,10 @@ def save_model(path: Path | str, model: SavedModel) -> None:
         "slip_time_constant_frames": model.slip_time_constant_frames,
         "features": model.features,
         "field": None if model.field is None else dataclasses.asdict(model.field),
+        # JSON has no NaN: a calibration without a measured residual stores null.
+        "quality_lk_residual": None
+        if quality is None or not math.isfinite(quality.lk_residual)
+        else quality.lk_residual,
         "metadata": model.metadata,
     }
     header["sha256"] = _digest(arrays, header)
@@ -245,6 +261,7 @@ def load_model(path: Path | str) -> SavedModel:
             arrays.get("relative_reference"),
             _feature_kind(header.get("features", "points")),
             None if header.get("field") is None else FieldConfig(**header["field"]),
+            _quality_reference(header, arrays),
         )
     except (KeyError, TypeError, ValueError) as err:
         raise ModelFileError(f"{source}: incomplete model file ({err})") from None
@@ -266,6 +283,19 @@ def _read_arrays(source: Path, only: str | None = None) -> dict[str, npt.NDArray
             return {name: archive[name] for name in names}
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
         raise ModelFileError(f"{source}: not a readable model file ({err})") from None
+
+
+def _quality_reference(
+    header: dict[str, Any], arrays: dict[str, npt.NDArray[Any]]
+) -> QualityReference | None:
+    if "quality.feature_low" not in arrays:
+        return None  # a file before version 7: the angle frame's quality is the healthy share
+    residual = header.get("quality_lk_residual")
+    return QualityReference(
+        math.nan if residual is None else float(residual),
+        arrays["quality.feature_low"],
+        arrays["quality.feature_high"],
+    )
 
 
 def _feature_kind(value: object) -> FeatureKind:

@@ -28,6 +28,7 @@ dearest LK call of a frame while it changes nothing.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -303,6 +304,10 @@ class PointTracker:
         self._pending: GreyImage | None = None  # the frame `register` is due for
         self.refreshes = 0  # keyframes re-taken since start
         self.disagreements = 0  # registrations rejected since start: a tracking-quality signal
+        # The last frame's LK residual: the median over its tracked points of LK's own error
+        # (mean absolute grey-level difference of the point's window), NaN before any frame.
+        self.lk_residual = math.nan
+        self._lk_error: npt.NDArray[np.float32] = np.zeros(0, dtype=np.float32)
         self.far_frames = 0  # frames not registered: no keyframe near enough
         self.expiries = 0  # keyframes re-taken because they expired (TrackerConfig.expire_age_s)
         # Doubles each time the keyframe store fills while learning (TrackerConfig.max_keyframes).
@@ -365,6 +370,7 @@ class PointTracker:
         an older image with points placed for this one."""
         index = self.keyframes.nearest_by_look(frame)
         moved, ok = self._lk_pass(self.keyframes.images[index], frame, self.keyframes.points[index])
+        self.lk_residual = self._median_error(ok)
         self.points = moved
         self.healthy = ok & self._inside(moved)
         self._rest_turns[:] = 0
@@ -379,9 +385,11 @@ class PointTracker:
         alive = np.flatnonzero(self.healthy)
         moved = self.points.copy()
         ok = np.zeros(self.n_points, dtype=bool)
+        self.lk_residual = math.nan
         if alive.size:
             start = self.points[alive]
             tracked, ok_alive = self._lk_pass(self._previous, frame, start)
+            self.lk_residual = self._median_error(ok_alive)
             if c.fb_check:
                 back, ok_back = self._lk_pass(frame, self._previous, tracked)
                 ok_alive &= ok_back & (np.abs(back - start).max(axis=1) <= c.fb_max_px)
@@ -495,11 +503,11 @@ class PointTracker:
     ) -> tuple[Points, BoolArray]:
         max_level = self.config.max_level if level is None else level
         if initial is None:
-            moved, status, _ = cv2.calcOpticalFlowPyrLK(
+            moved, status, error = cv2.calcOpticalFlowPyrLK(
                 source, target, points, None, maxLevel=max_level, **self._lk
             )
         else:  # registration: starts from the frame-to-frame estimate
-            moved, status, _ = cv2.calcOpticalFlowPyrLK(
+            moved, status, error = cv2.calcOpticalFlowPyrLK(
                 source,
                 target,
                 points,
@@ -509,7 +517,13 @@ class PointTracker:
                 criteria=self._register_criteria,
                 flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
             )
+        self._lk_error = np.asarray(error, dtype=np.float32).ravel()
         return np.asarray(moved, dtype=np.float32).reshape(-1, 2), status.ravel().astype(bool)
+
+    def _median_error(self, found: BoolArray) -> float:
+        """The median of the last LK pass's error over the points it found (NaN: none)."""
+        errors = self._lk_error[found]
+        return float(np.median(errors)) if errors.size else math.nan
 
     def _inside(self, points: Points) -> BoolArray:
         height, width = self.reference.shape

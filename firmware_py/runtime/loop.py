@@ -98,6 +98,8 @@ class RunStats:
     disconnects: int = 0
     overruns: int = 0  # iterations whose work took longer than a frame period
     reacquisitions: int = 0  # re-acquisitions the loop asked for (too few points)
+    quality_sum: float = 0.0  # of the angle frames' quality, over the frames with an estimate
+    quality_min: float = math.inf
     angle_frames_sent: int = 0
     valid_frames_sent: int = 0
     can_send_errors: int = 0
@@ -430,8 +432,13 @@ class RuntimeLoop:
         self, valid: bool, stale: bool, out_of_range: bool, estimate: Estimate | None = None
     ) -> bool:
         quality = 0.0
-        if estimate is not None and self.n_kept:
-            quality = estimate.n_healthy / self.n_kept
+        if estimate is not None and estimate.quality is not None:
+            quality = estimate.quality.overall  # points, LK residual, features' range
+        elif estimate is not None and self.n_kept:
+            quality = estimate.n_healthy / self.n_kept  # a model file without the reference
+        if estimate is not None:
+            self.stats.quality_sum += quality
+            self.stats.quality_min = min(self.stats.quality_min, quality)
         report = wire.AngleReport(
             self.sm.state,
             self._last_angle,
@@ -490,6 +497,10 @@ class RuntimeLoop:
             "watchdog_expiries": s.watchdog_expiries,
             "watchdog_blocked": s.watchdog_blocked,
             "reacquisitions": s.reacquisitions,
+            "quality": {
+                "mean": s.quality_sum / s.frames if s.frames else None,
+                "min": s.quality_min if s.frames else None,
+            },
             "state_iterations": dict(s.state_iterations),
             "state_seconds": dict(s.state_seconds),
             "final_state": self.sm.state.name,

@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from firmware_py.estimation.estimator import Estimator
+from firmware_py.estimation.tracking import LK_EPSILON_PX
 from hal.errors import SonojointError
 from hal.types import GreyImage
 
@@ -80,7 +81,7 @@ def register(
         None,
         winSize=(tc.win_size_px, tc.win_size_px),
         maxLevel=tc.max_level,
-        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01),
+        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, LK_EPSILON_PX),
     )
     back = np.asarray(back, dtype=np.float32).reshape(-1, 2)
     error = np.linalg.norm(back - start, axis=1)

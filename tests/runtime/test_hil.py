@@ -123,6 +123,13 @@ def test_clean_run(rig_factory: Callable[..., Rig]) -> None:
     hist = rig.loop.latency
     assert hist.n == len(its) and hist.counts.sum() == hist.n
     assert rig.loop.work.n == rig.loop.stats.frames == len(its)  # a frame's whole work, each
+    # Each angle frame carries its estimate's quality (u8, 1/250 steps), as good as calibration
+    # on this clean trial most of the time.
+    sent = [it.estimate.quality.overall for it in its if it.estimate and it.estimate.quality]
+    received = [a.quality for a in rig.exo.node.accepted]
+    assert len(received) == len(sent) == len(its)
+    np.testing.assert_allclose(received, sent, atol=0.5 / 250 + 1e-9)
+    assert np.median(received) > 0.8
     assert_safe(rig)
 
 
@@ -199,6 +206,8 @@ def test_image_faults_degrade_within_3_frames_and_recover(
         assert during is not None and during.n_healthy < rig.loop.n_kept / 2
         assert back is not None and back.n_healthy > 0.9 * rig.loop.n_kept
         assert rig.loop.stats.reacquisitions > 0
+        assert during.quality is not None and back.quality is not None
+        assert during.quality.overall < 0.5 < back.quality.overall
     assert_safe(rig)
 
 
@@ -392,6 +401,7 @@ def test_cli_run_writes_statistics(model_file: Path, tmp_path: Path) -> None:
     # Each frame's whole work (its registration, after the send, included) is reported too.
     work = stats["frame_work_ms"]
     assert 0 < work["p50"] <= work["p99"] <= work["max"]
+    assert 0 <= stats["quality"]["min"] <= stats["quality"]["mean"] <= 1
     seconds = stats["state_seconds"]
     # The loop watchdog is on the wall clock: on a loaded machine it may fire and rightly put
     # the loop in DEGRADED for a while. Only a run it left alone must be RUNNING throughout.
