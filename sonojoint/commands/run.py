@@ -250,6 +250,10 @@ def run(args: argparse.Namespace) -> int:
         f"{summary['overruns']} overruns, final state {summary['final_state']} "
         f"({summary['stop_reason']})"
     )
+    quality = summary["quality"]
+    if quality["mean"] is not None:
+        mean, least = quality["mean"], quality["min"]
+        print(f"quality (1: as at calibration) mean {mean:.2f}, min {least:.2f}")
     if exo is not None:
         e = summary["exoskeleton"]
         print(
