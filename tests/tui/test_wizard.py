@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -176,6 +177,7 @@ async def test_whole_wizard_to_a_saved_model_that_streams(tmp_path: Path) -> Non
         await pilot.pause(0.5)
         text = screen_text(app)
         assert "RUNNING" in text and "angle frames" in text
+        assert re.search(r"quality: [01]\.\d\d", text)  # the model saved here has its reference
         assert runtime.exo.node.stats.accepted > 0
         await press(pilot, "s")
         await wait_for(pilot, runtime.done.is_set, "the loop to stop")

@@ -122,10 +122,12 @@ class GoLiveScreen(StepScreen):
             colour = STATE_COLOURS.get(it.state, "white")
             angle = it.estimate.angle_deg if it.estimate is not None else math.nan
             points = it.estimate.n_healthy if it.estimate is not None else 0
+            quality = it.estimate.quality if it.estimate is not None else None
+            shown = "-" if quality is None else f"{quality.overall:.2f}"
             self.query_one("#angle", Static).update(
                 f"angle: {angle:+7.1f} deg{'' if it.valid else ' (not valid)'}\n"
                 f"state: [{colour}]{it.state.name}[/]\n"
-                f"points: {points}/{loop.n_kept}   frames: {loop.stats.frames}"
+                f"points: {points}/{loop.n_kept}   quality: {shown}   frames: {loop.stats.frames}"
             )
             s = loop.stats
             lines = [
