@@ -54,6 +54,7 @@ def result_dict(result: ProtocolResult) -> dict[str, Any]:
                 "frames": c.n_frames,
                 "rmse_deg": c.rmse_deg,
                 "r2": c.r2,
+                **_quality_summary(c.quality),
             }
             for c in result.clips
         ],
@@ -68,6 +69,13 @@ def result_dict(result: ProtocolResult) -> dict[str, Any]:
         "features": result.features,
         **result.extra,
     }
+
+
+def _quality_summary(quality: npt.NDArray[np.float64] | None) -> dict[str, float]:
+    """A clip's mean and minimum quality, where its frames have one."""
+    if quality is None or not np.isfinite(quality).any():
+        return {}
+    return {"quality_mean": float(np.nanmean(quality)), "quality_min": float(np.nanmin(quality))}
 
 
 def write_json(result: ProtocolResult, path: Path) -> None:
@@ -104,16 +112,26 @@ def write_figures(result: ProtocolResult, folder: Path) -> list[Path]:
     folder.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
 
-    # 1. Measured and estimated angle over time, clips (and the pauses in them) end to end.
-    fig, ax = plt.subplots(figsize=(10, 4))
+    # 1. Measured and estimated angle over time, clips (and the pauses in them) end to end;
+    # below it, where the estimates have one, each frame's quality (docs/can.md "Quality").
+    with_quality = any(c.quality is not None and np.isfinite(c.quality).any() for c in result.clips)
+    if with_quality:
+        fig, (ax, q_ax) = plt.subplots(
+            2, 1, figsize=(10, 5.5), sharex=True, gridspec_kw={"height_ratios": [3, 1]}
+        )
+    else:
+        fig, ax = plt.subplots(figsize=(10, 4))
     offset = 0.0
     for clip in result.clips:
-        t, (measured, estimated) = laid_end_to_end(
-            clip.t_s, [clip.measured_deg, clip.estimated_deg], offset
-        )
+        series = [clip.measured_deg, clip.estimated_deg]
+        if with_quality:
+            series.append(np.full(clip.n_frames, np.nan) if clip.quality is None else clip.quality)
+        t, (measured, estimated, *quality) = laid_end_to_end(clip.t_s, series, offset)
         alpha = 0.5 if clip.role == "calibration" else 1.0
         ax.plot(t, measured, color="black", lw=1.0, alpha=alpha)
         ax.plot(t, estimated, color="tab:red", lw=1.0, alpha=alpha)
+        if quality:
+            q_ax.plot(t, quality[0], color="tab:green", lw=1.0)
         end = float(t[-1])
         if clip.role == "calibration":
             ax.axvline(end, color="tab:blue", ls="--", lw=1)
@@ -121,7 +139,13 @@ def write_figures(result: ProtocolResult, folder: Path) -> list[Path]:
         offset = end + PAUSE_SHOWN_S
     ax.plot([], [], color="black", label="measured")
     ax.plot([], [], color="tab:red", label="estimated")
-    ax.set_xlabel(f"time, clips end to end, pauses shown as {PAUSE_SHOWN_S:g} s (s)")
+    xlabel = f"time, clips end to end, pauses shown as {PAUSE_SHOWN_S:g} s (s)"
+    if with_quality:
+        q_ax.set_ylim(0.0, 1.05)
+        q_ax.set_ylabel("quality")
+        q_ax.set_xlabel(xlabel)
+    else:
+        ax.set_xlabel(xlabel)
     ax.set_ylabel("angle (deg)")
     ax.set_title(f"{result.protocol}: RMSE {result.rmse_deg:.2f} deg, R^2 {result.r2:.3f}")
     ax.legend(loc="lower right")

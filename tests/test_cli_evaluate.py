@@ -48,6 +48,9 @@ def test_writes_json_figures_and_model(
     for key in ("rmse_deg", "r2", "points_found", "points_kept", "lambda", "frames_per_s"):
         assert key in data
     assert data["rmse_deg"] < 1.5
+    calibration, test = data["clips"]
+    assert "quality_mean" not in calibration  # the fit on its own frames: nothing to judge
+    assert 0 <= test["quality_min"] <= test["quality_mean"] <= 1
     assert sorted(p.name for p in (out / "fig").iterdir()) == [
         "angle_over_time.png",
         "estimated_vs_measured.png",

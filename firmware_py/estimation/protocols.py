@@ -43,6 +43,9 @@ class ClipResult:
     measured_deg: FloatArray
     estimated_deg: FloatArray
     n_frames: int
+    # Each estimated frame's quality (docs/can.md "Quality"; NaN where the model has no
+    # reference); None where there is none to give (calibration, within-trial validation).
+    quality: FloatArray | None = None
 
     @property
     def rmse_deg(self) -> float:
@@ -296,12 +299,22 @@ def stream(
 def _estimated(estimator: Estimator, recording: Recording, progress: Progress | None) -> ClipResult:
     """One test recording estimated causally, frame by frame, as the device would."""
     estimates = np.empty(recording.n_frames)
+    quality = np.full(recording.n_frames, np.nan)
     for i, (frame, t) in enumerate(zip(recording.frames(), recording.t_s, strict=False)):
-        estimates[i] = estimator.step(frame, float(t)).angle_deg
+        estimate = estimator.step(frame, float(t))
+        estimates[i] = estimate.angle_deg
+        if estimate.quality is not None:
+            quality[i] = estimate.quality.overall
         if progress:
             progress(1)
     return ClipResult(
-        recording.name, "test", recording.t_s, recording.angle_deg, estimates, recording.n_frames
+        recording.name,
+        "test",
+        recording.t_s,
+        recording.angle_deg,
+        estimates,
+        recording.n_frames,
+        quality,
     )
 
 
