@@ -129,8 +129,20 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--period-s", type=positive_float, help="movement period, for cycle trimming")
     p.add_argument("--max-points", type=positive_int, default=TrackerConfig.max_corners)
     add_feature_arguments(p)
-    p.add_argument("--json", type=Path, metavar="FILE", help="write the results as JSON")
-    p.add_argument("--report", type=Path, metavar="DIR", help="write PNG figures")
+    p.add_argument(
+        "--json",
+        type=Path,
+        metavar="FILE",
+        help="write the results as JSON: per clip (frames, RMSE, R^2, a test clip's quality), "
+        "overall, points, lambda, frames/s",
+    )
+    p.add_argument(
+        "--report",
+        type=Path,
+        metavar="DIR",
+        help="write PNG figures: angle over time (the test frames' quality under it), "
+        "estimated vs measured, RMSE per clip",
+    )
     p.add_argument("--save-model", type=Path, metavar="FILE", help="save the calibrated model")
     p.set_defaults(run=run)
 
