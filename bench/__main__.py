@@ -36,6 +36,7 @@ NAMES = (
     "runtime",
     "drift",
     "lambda",
+    "quality",
 )
 
 
@@ -117,7 +118,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         t0 = time.perf_counter()
         try:
             module = _module(name)
-            if args.quick and name in ("pipeline", "baseline_paper"):
+            if args.quick and name in ("pipeline", "baseline_paper", "quality"):
                 from bench.bench_pipeline import PASSIVE
 
                 result = module.run(splits=(PASSIVE,))

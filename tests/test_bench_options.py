@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from bench import bench_can, bench_filters, bench_hal, bench_lambda
+from bench import bench_can, bench_filters, bench_hal, bench_lambda, bench_quality
 from bench.bench_drift import _configs
 from bench.bench_pipeline import opencv_threads, tracker_changes
 from firmware_py.estimation.tracking import TrackerConfig
@@ -58,6 +58,17 @@ def test_help_describes_the_bench_and_does_not_run_it(
     with pytest.raises(SystemExit) as exit_info:
         module.main(["--quick"])  # an option these benches do not have
     assert exit_info.value.code == 2
+
+
+def test_bench_quality_help_describes_it_and_does_not_run_it(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        bench_quality.main(["--help"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: python -m bench.bench_quality")
+    assert (bench_quality.__doc__ or "").splitlines()[0] in out and "--quick" in out
 
 
 def test_the_more_splits_swap_calibration_and_test_or_add_run_02() -> None:
