@@ -21,6 +21,7 @@ of the feature count, stored in the model file (docs/formats.md).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +36,8 @@ MIN_MARGIN = 0.5  # px: a feature that barely moved in calibration may still jit
 
 @dataclass(frozen=True, slots=True)
 class Quality:
+    """One frame's three shares (each 0-1, 1 as at calibration) and their product."""
+
     points: float
     residual: float
     range: float
@@ -72,9 +75,9 @@ class QualityReference:
     ) -> Quality:
         """This frame's quality. `in_use`: the features the model in use reads (None: all)."""
         points = n_healthy / n_kept if n_kept else 0.0
-        if not np.isfinite(lk_residual):
+        if not math.isfinite(lk_residual):
             residual = 0.0  # nothing tracked this frame
-        elif lk_residual <= self.lk_residual or not np.isfinite(self.lk_residual):
+        elif lk_residual <= self.lk_residual or not math.isfinite(self.lk_residual):
             residual = 1.0
         else:
             residual = self.lk_residual / lk_residual
