@@ -57,14 +57,17 @@ class ImageFaults:
             return self._last
         image = self.image_at(t_s)
         if self.mode == "blank":
-            image = self._rng.integers(0, 3, image.shape, dtype=np.uint8)
+            image = self._no_echo(image.shape)
         elif self.mode == "shadow":
             image = image.copy()
             below = round(self.SHADOW_KEEP * image.shape[0])
-            dark = image[below:]
-            dark[:] = self._rng.integers(0, 3, dark.shape, dtype=np.uint8)
+            image[below:] = self._no_echo(image[below:].shape)
         self._last = image
         return image
+
+    def _no_echo(self, shape: tuple[int, ...]) -> GreyImage:
+        """Black with a little noise: what the probe shows where nothing reflects."""
+        return self._rng.integers(0, 3, shape, dtype=np.uint8)
 
 
 @dataclass

@@ -33,14 +33,17 @@ def test_the_reference_widens_each_range_and_judges_each_part() -> None:
     assert reference.judge(0, 100, math.nan, inside).overall == 0.0  # nothing tracked
 
 
-@pytest.fixture(scope="module")
-def calibrated(tmp_path_factory: pytest.TempPathFactory) -> tuple[Estimator, list[np.ndarray]]:
-    folder: Path = tmp_path_factory.mktemp("clips")
+def _calibrate(folder: Path, config: EstimatorConfig) -> tuple[Estimator, list[np.ndarray]]:
     clips = [open_clip(moving_clip(folder, f"q{i}", n=130, t0_s=i * 130 / 63)) for i in range(2)]
-    config = EstimatorConfig(tracker=TrackerConfig(max_corners=150, min_points=20))
     calibrator = Calibrator(config)
     calibrator.add_recording(clips[0])
     return calibrator.fit(63.0), list(clips[1].frames())
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory: pytest.TempPathFactory) -> tuple[Estimator, list[np.ndarray]]:
+    config = EstimatorConfig(tracker=TrackerConfig(max_corners=150, min_points=20))
+    return _calibrate(tmp_path_factory.mktemp("clips"), config)
 
 
 def test_quality_is_high_on_the_calibrated_movement_and_falls_with_noise_and_strays(
@@ -75,3 +78,21 @@ def test_quality_is_high_on_the_calibrated_movement_and_falls_with_noise_and_str
     q = estimator.estimate().quality
     assert q is not None and q.points == 1.0
     assert q.range == pytest.approx(0.5, abs=0.03)
+
+
+def test_lost_points_do_not_count_against_the_range(tmp_path: Path) -> None:
+    """A lost point's frozen coordinates are not read by the model in use (it is refit
+    without them), so wherever they lie they leave the range share alone; the points share
+    falls. Without the field cleaning, which would pull them back towards the field anyway."""
+    config = EstimatorConfig(tracker=TrackerConfig(max_corners=150, min_points=20), field=None)
+    estimator, frames = _calibrate(tmp_path, config)
+    estimator.tracker.reacquire(frames[0])
+    estimator.step(frames[1])
+    tracker = estimator.tracker
+    kept = np.flatnonzero(estimator.kept & tracker.healthy)
+    lost = kept[1::3]
+    tracker.healthy[lost] = False
+    tracker.points[lost, 0] += 30.0
+    q = estimator.estimate().quality
+    assert q is not None and q.range > 0.95
+    assert q.points == pytest.approx(1 - len(lost) / estimator.kept.sum(), abs=0.01)

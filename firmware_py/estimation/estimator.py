@@ -363,6 +363,12 @@ class Estimator:
         # changes. A lost point's frozen coordinate would otherwise bias every estimate.
         self._active = model
         self._active_lost = np.zeros(int(kept.sum()), dtype=bool)
+        # The features the model in use reads, for the quality's range share: with point
+        # features, the healthy points' x and y (lost ones keep frozen coordinates); with
+        # field features, all of them (None).
+        self._in_use: BoolArray | None = (
+            np.ones(2 * int(kept.sum()), dtype=bool) if feature_kind == "points" else None
+        )
         # The keyframes as calibration left them (Calibrator.fit sets it): the tracker re-takes
         # keyframes as it runs (expiry, refresh), but a saved model must hold the calibration's.
         self.calibration_keyframes: Keyframes | None = None
@@ -411,17 +417,16 @@ class Estimator:
         healthy = self.tracker.healthy[self.kept]
         n_healthy = int(np.count_nonzero(healthy))
         features = self.features(points[self.kept].astype(np.float64), healthy)
-        quality = None
-        if self.quality_reference is not None:
-            # Point features: the lost points' (frozen) coordinates are not in use.
-            in_use = np.repeat(healthy, 2) if self.feature_kind == "points" else None
-            quality = self.quality_reference.judge(
-                n_healthy, len(healthy), self.tracker.lk_residual, features, in_use
-            )
         lost = ~healthy
         if self.feature_kind == "points" and not np.array_equal(lost, self._active_lost):
             self._active = self._model_without(lost)
             self._active_lost = lost
+            self._in_use = np.repeat(healthy, 2)
+        quality = None
+        if self.quality_reference is not None:
+            quality = self.quality_reference.judge(
+                n_healthy, len(healthy), self.tracker.lk_residual, features, self._in_use
+            )
         # The bare dot product: `predict`'s input checks cost 6x more than the product itself.
         angle = float(features @ self._active.weights_raw + self._active.intercept_deg)
         if self.filter_config.kind == "causal":
