@@ -188,14 +188,16 @@ def test_block_cv_matches_brute_force_refits(n: int, p: int, block: int, gap: in
 
 
 @pytest.mark.parametrize(
-    ("n", "p", "block", "gap"), [(40, 12, 5, 0), (40, 12, 4, 2), (400, 20, 100, 50)]
+    ("n", "p", "block", "gap"),
+    [(40, 12, 5, 0), (40, 12, 4, 2), (47, 12, 5, 3), (60, 12, 4, 9), (400, 20, 100, 50)],
 )
 @pytest.mark.parametrize("route", ["woodbury", "refit", "auto"])
 def test_both_block_cv_routes_match_brute_force_refits(
     n: int, p: int, block: int, gap: int, route: BlockRoute
 ) -> None:
     """The m x m held-out systems and the per-fold eigendecompositions compute one quantity;
-    at 400 x 20 with 200-frame spans "auto" takes the refit."""
+    at 400 x 20 with 200-frame spans "auto" takes the refit. Gaps that are not a multiple of
+    the block, longer than it, and a last block cut short check the systems' shared tiles."""
     X, y = make_data(n, p, seed=4)
     Z, t = standardize(X, y)
     spec = Spectrum.of(Z, t, kernel=False)

@@ -48,8 +48,6 @@ Criterion: TypeAlias = Literal["loo", "gcv", "block"]
 # about 1.0 s, MRRR "evr" 1.1-1.2 s). Its deflation would pay off on numerically low-rank data,
 # but tracked points carry sub-pixel noise, so their spectrum has a full-rank tail: no gain seen.
 _EIGH_DRIVER = "evd"
-# Block CV batches its blocks up to this many floats in one temporary (32 MB).
-_BLOCK_BATCH_FLOATS = 1 << 22
 
 
 class RidgeInputError(InputError, ValueError):
@@ -210,6 +208,56 @@ BlockRoute: TypeAlias = Literal["auto", "woodbury", "refit"]
 _EIGH_FLOPS = 10.0
 
 
+@dataclass(frozen=True)
+class _Tiles:
+    """The frames cut at every span's and scored part's ends, so each span is a run of tiles.
+
+    Neighbouring spans overlap (with gaps as long as the blocks, a span is three blocks and
+    shares two with the next), so the hat matrix's entries between two tiles serve every span
+    that holds both. Each tile's strip, its entries against itself and the tiles before it
+    that share a span with it, is computed once per lambda instead of once per span: a third
+    of the products at equal blocks and gaps."""
+
+    edges: tuple[int, ...]  # tile k is frames edges[k]:edges[k + 1]
+    runs: tuple[tuple[int, int], ...]  # span f is tiles runs[f][0] up to runs[f][1] (excluded)
+    strip_start: tuple[int, ...]  # the first tile that shares a span with tile k
+
+    @classmethod
+    def of(cls, blocks: list[tuple[slice, slice]]) -> _Tiles:
+        cuts = {c for span, part in blocks for c in (span.start, span.stop)}
+        cuts |= {span.start + part.start for span, part in blocks}
+        cuts |= {span.start + part.stop for span, part in blocks}
+        edges = tuple(sorted(cuts))
+        index = {edge: k for k, edge in enumerate(edges)}
+        runs = tuple((index[span.start], index[span.stop]) for span, _ in blocks)
+        strip_start = list(range(len(edges) - 1))
+        for first, last in runs:
+            for k in range(first, last):
+                strip_start[k] = min(strip_start[k], first)
+        return cls(edges, runs, tuple(strip_start))
+
+    def strip_entries(self) -> int:
+        e = self.edges
+        return sum((e[k + 1] - e[k]) * (e[k + 1] - e[s]) for k, s in enumerate(self.strip_start))
+
+
+def cheaper_block_route(
+    spec: Spectrum, n_lambdas: int, blocks: list[tuple[slice, slice]]
+) -> Literal["woodbury", "refit"]:
+    """The route `block_squares` takes on "auto": the fewer flops (refit: primal fits only).
+
+    The measured speeds differ from the flop counts (`python -m bench.bench_hblock` shows
+    both routes' times beside this choice)."""
+    if spec.kernel:
+        return "woodbury"
+    r = spec.rows.shape[1]
+    spans = [span.stop - span.start for span, _ in blocks]
+    products = 2.0 * r * _Tiles.of(blocks).strip_entries()
+    woodbury = n_lambdas * (products + sum(m**3 / 3.0 for m in spans))
+    refit = sum(_EIGH_FLOPS * r**3 + 2.0 * m * r * r for m in spans)
+    return "woodbury" if woodbury <= refit else "refit"
+
+
 def block_squares(
     spec: Spectrum,
     t: Float64Array,
@@ -222,50 +270,80 @@ def block_squares(
 ) -> Float64Array:
     """Summed squared held-out residuals of every lambda, each block refit without its span.
 
-    Two exact routes; "auto" takes the cheaper by flop count, shape by shape:
+    Two exact routes; "auto" takes the cheaper by flop count:
     - "woodbury": leaving out a set S, its held-out residuals are (I - H_SS)^-1 r_S (exact for
-      any quadratic penalty), one m x m system per block and lambda (m the span's frames);
+      any quadratic penalty), one m x m system per block and lambda (m the span's frames),
+      assembled from tile strips shared by overlapping spans (`_Tiles`);
     - "refit" (primal only): each block's span is taken off the Gram matrix, re-centred on the
       frames left, and that fold's own eigendecomposition serves every lambda. It does not grow
       with the grid, so it wins once spans are long against the features.
     Only the scored part of each span (the block without its gaps) counts. `tick` is called
-    after each batch of blocks.
+    after each block (refit) or each lambda (woodbury).
     """
-    n = t.shape[0]
-    r = spec.rows.shape[1]
-    # Blocks of one shape (span length, scored part) are solved as a batch, as many at a time
-    # as keep the (lambdas, blocks, length, r) temporary under _BLOCK_BATCH_FLOATS.
-    shapes: dict[tuple[int, int, int], list[int]] = {}
-    for span, scored in blocks:
-        key = (span.stop - span.start, scored.start, scored.stop)
-        shapes.setdefault(key, []).append(span.start)
-    gram = g = None
+    if route == "auto":
+        route = cheaper_block_route(spec, lams.size, blocks)
+    if route == "woodbury":
+        return _woodbury_squares(spec.rows, resid, phi, blocks, _Tiles.of(blocks), tick)
+    if spec.kernel:
+        raise RidgeInputError("the refit route of block CV is for primal fits")
+    gram = (spec.vectors * spec.s2) @ spec.vectors.T  # Z^T Z from its spectrum
+    g = spec.vectors @ spec.proj  # Z^T t
     sq = np.zeros(lams.size)
-    for (m, lo, hi), starts in shapes.items():
-        woodbury = lams.size * (2.0 * m * m * r + m**3 / 3.0)
-        refit = _EIGH_FLOPS * r**3 + 2.0 * m * r * r
-        if route == "refit" or (route == "auto" and not spec.kernel and refit < woodbury):
-            if spec.kernel:
-                raise RidgeInputError("the refit route of block CV is for primal fits")
-            if gram is None:
-                gram = (spec.vectors * spec.s2) @ spec.vectors.T  # Z^T Z from its spectrum
-                g = spec.vectors @ spec.proj  # Z^T t
-            assert g is not None
-            for start in starts:
-                sq += _refit_block(spec.Z, t, gram, g, lams, slice(start, start + m), lo, hi)
-                if tick is not None:
-                    tick()
-            continue
-        step = max(1, _BLOCK_BATCH_FLOATS // (lams.size * m * r))
-        for first in range(0, len(starts), step):
-            idx = np.asarray(starts[first : first + step])[:, None] + np.arange(m)
-            rs = spec.rows[idx]  # (blocks, m, r)
-            h_ss = (rs[None] * phi.T[:, None, None, :]) @ rs.transpose(0, 2, 1)[None]
-            rhs = resid[idx].transpose(2, 0, 1)[..., None]  # (lambdas, blocks, m, 1)
-            e = np.linalg.solve(np.eye(m) - (h_ss + 1.0 / n), rhs)[..., lo:hi, 0]
-            sq += np.sum(e * e, axis=(1, 2))
-            if tick is not None:
-                tick()
+    for span, part in blocks:
+        sq += _refit_block(spec.Z, t, gram, g, lams, span, part.start, part.stop)
+        if tick is not None:
+            tick()
+    return sq
+
+
+def _woodbury_squares(
+    rows: Float64Array,
+    resid: Float64Array,
+    phi: Float64Array,
+    blocks: list[tuple[slice, slice]],
+    tiles: _Tiles,
+    tick: Callable[[], None] | None,
+) -> Float64Array:
+    """The "woodbury" route of `block_squares`: (I - H_SS) e = r_S for every span and lambda.
+
+    H = 1/n + A A^T with A = rows * sqrt(phi) (phi > 0), so each tile's strip is one product of
+    A's rows. Only the lower triangle of each system is filled in: the Cholesky solve reads no
+    more (I - H_SS is positive definite: a span always leaves frames to train on)."""
+    n = rows.shape[0]
+    e = tiles.edges
+    sq = np.zeros(phi.shape[1])
+    scaled = np.empty_like(rows)
+    for k in range(phi.shape[1]):
+        np.multiply(rows, np.sqrt(phi[:, k]), out=scaled)
+        strips: dict[int, Float64Array] = {}
+        for (span, part), (first, last) in zip(blocks, tiles.runs, strict=True):
+            for done in [j for j in strips if j < first]:
+                del strips[done]  # spans move forward: no later span holds this tile
+            m = span.stop - span.start
+            system = np.zeros((m, m), order="F")
+            for j in range(first, last):
+                strip = strips.get(j)
+                if strip is None:
+                    # SciPy's BLAS, as the solve below: NumPy's is another library with its
+                    # own thread pool, and alternating between two pools of spinning workers
+                    # made this loop three times slower on two threads. Transposed views of
+                    # the C-ordered rows are what Fortran BLAS reads without a copy.
+                    head = e[tiles.strip_start[j]]
+                    tile, rest = scaled[e[j] : e[j + 1]], scaled[head : e[j + 1]]
+                    strip = blas.dgemm(1.0, tile.T, rest.T, trans_a=1)  # tile @ rest.T
+                    strips[j] = strip
+                top, bottom = e[j] - span.start, e[j + 1] - span.start
+                system[top:bottom, :bottom] = strip[:, span.start - e[tiles.strip_start[j]] :]
+            system *= -1.0
+            system -= 1.0 / n
+            system.flat[:: m + 1] += 1.0
+            _, x, info = lapack.dposv(system, resid[span, k], lower=1, overwrite_a=1)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"a held-out block's system is singular (info={info})")
+            held_out = x[part]
+            sq[k] += float(held_out @ held_out)
+        if tick is not None:
+            tick()
     return sq
 
 
