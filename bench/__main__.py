@@ -27,6 +27,7 @@ BENCH_DIR = Path(importlib.import_module("bench").__file__ or ".").resolve().par
 RESULTS = BENCH_DIR / "results.json"
 NAMES = (
     "ridge",
+    "hblock",
     "hal",
     "can",
     "pipeline",

@@ -9,8 +9,8 @@ back to back took 2.61-2.92 s with one BLAS thread against 3.06-3.41 s with two 
 each, alternating), and `evaluate` ran at 144 against 138 frames/s. So the protocols and the
 runtime loop run BLAS on one thread while they track frames (`one_blas_thread`). The stream
 protocol's calibration fit, between its two loops, keeps the library's threads: "auto"'s
-h-block cross-validation is one large job (34 s on two threads against 48 s on one, two trials
-at 1000 points, docs/ridge.md).
+h-block cross-validation is one large job (10.6 s on two threads against 15.5 s on one, two
+trials at 1000 points, docs/ridge.md).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The benches' command lines: `--tracker JSON` (checked field names, applied to every tracker),
 and `--help` on the benches without options; the work bound's thread switch; bench_lambda's
-leave-one-recording-out score."""
+leave-one-recording-out score; bench_hblock's routes on one small case."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from bench import bench_can, bench_filters, bench_hal, bench_lambda, bench_quality
+from bench import bench_can, bench_filters, bench_hal, bench_hblock, bench_lambda, bench_quality
 from bench.bench_drift import _configs
 from bench.bench_pipeline import opencv_threads, tracker_changes
 from firmware_py.estimation.tracking import TrackerConfig
@@ -44,7 +44,9 @@ def test_bench_drift_applies_the_changes_to_both_trackers() -> None:
     }
 
 
-@pytest.mark.parametrize("module", [bench_can, bench_hal, bench_filters, bench_lambda])
+@pytest.mark.parametrize(
+    "module", [bench_can, bench_hal, bench_filters, bench_lambda, bench_hblock]
+)
 def test_help_describes_the_bench_and_does_not_run_it(
     module: ModuleType, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -127,3 +129,11 @@ def test_one_trial_out_predicts_each_recording_from_the_others_only() -> None:
     first, second = angles[:100], angles[100:]
     means = np.r_[(first - second.mean()) ** 2, (second - first.mean()) ** 2].mean()
     assert curve[1] == pytest.approx(means, rel=0.01)
+
+
+def test_bench_hblock_times_routes_that_give_one_curve() -> None:
+    """The routes it times (and the one from before the shared tiles) agree on a small case."""
+    case = bench_hblock.time_case(1600, 40, repeats=1, seed=0)
+    assert case["curves_max_rel_diff"] < 1e-8
+    assert case["auto_route"] in ("woodbury", "refit")
+    assert case["lam"] > 0 and case["fit_hblock_s"] > 0

@@ -257,7 +257,7 @@ def stream(
 
     The frames are tracked on one BLAS thread (firmware_py/cores.py). The fit between is one
     large job with the library's threads: "auto"'s h-block cross-validation of two trials at
-    1000 points took 34 s on two against 48 s on one (docs/ridge.md).
+    1000 points takes 10.6 s on two against 15.5 s on one (docs/ridge.md).
     """
     if not 0 < n_calibrate < len(recordings):
         raise InputError(

@@ -30,7 +30,7 @@ Frame-wise leave-one-out is optimistic on a time series: at 63 Hz a frame's neig
 duplicates of it, so "held out" frames are predicted almost from themselves and the curve favours
 too little regularization. ``criterion="block"`` leaves out contiguous blocks (optionally with a
 gap on each side, "h-block" CV) instead, exactly, from the same factorization; it costs about
-``n * block * r`` per grid value on top.
+``2 n (block + 2 gap) r`` flops per grid value on top (ridge_cv.block_squares).
 """
 
 from __future__ import annotations
