@@ -82,3 +82,30 @@ async def test_the_wizard_trains_on_the_common_scale_at_the_lambda_asked(tmp_pat
     assert model.ridge.lam == 300.0  # `calibrate --lam 300`, not cross-validated
     varying = model.ridge.feature_std[~model.ridge.constant]
     assert np.ptp(varying) == 0.0  # one common scale
+
+
+async def test_the_status_line_says_when_the_bar_waits_for_cross_validation(
+    tmp_path: Path,
+) -> None:
+    """The fit calls back with no frames while it chooses lambda: the bar stands still then,
+    so the line above it says why; a tick queued after training ended changes nothing."""
+    options = WizardOptions(sim=True, live=False)
+    app = CalibrationApp(options, WizardState(session_path=tmp_path / "none"), start_at=4)
+    async with app.run_test(size=(80, 24)) as pilot:
+        screen = app.screen
+        assert isinstance(screen, TrainScreen)
+        screen._training = True  # as on_mount sets it when it starts the training thread
+        screen.frames_total = 400
+        screen._on_frames(100)
+        screen._progress()
+        await pilot.pause()
+        assert "Training: tracking..." in screen_text(app)
+        screen._on_frames(0)  # the cross-validation's tick
+        screen._progress()
+        await pilot.pause()
+        assert "Training: choosing lambda by cross-validation..." in screen_text(app)
+        screen._on_frames(100)  # the test frames after the fit
+        screen._training = False
+        screen._progress()
+        await pilot.pause()
+        assert "tracking" not in screen_text(app)  # ended: the timer's late tick is ignored

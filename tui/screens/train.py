@@ -14,6 +14,7 @@ import numpy as np
 from textual.app import ComposeResult
 from textual.binding import Binding, BindingType
 from textual.containers import Vertical
+from textual.timer import Timer
 from textual.widgets import DataTable, Footer, Header, ProgressBar, Static
 from textual.worker import Worker, WorkerState
 
@@ -46,7 +47,12 @@ class TrainScreen(StepScreen):
         super().__init__()
         self.frames_done = 0  # written by the training thread, read by the UI timer
         self.frames_total = 1
+        # Set by the training thread when the fit calls back with no frames: the bar waits
+        # while cross-validation chooses lambda (seconds, on a long calibration).
+        self.choosing_lambda = False
         self._cancelled = False  # set by the UI thread; the training thread stops at the next frame
+        self._ticker: Timer | None = None  # the progress bar's timer while training runs
+        self._training = False
 
     def compose(self) -> ComposeResult:
         yield Header()
@@ -68,13 +74,15 @@ class TrainScreen(StepScreen):
             self.show_report(self.state.report)
         elif self.live:
             self.run_worker(self._train, thread=True, name="train", exit_on_error=False)
-            self.set_interval(0.25, self._progress)
+            self._training = True
+            self._ticker = self.set_interval(0.25, self._progress)
         else:
             self.query_one("#verdict", Static).update("Live data off: nothing trained.")
 
     def _on_frames(self, n: int) -> None:
         if self._cancelled:
             raise TrainingCancelledError  # quitting must not wait minutes for training to end
+        self.choosing_lambda = n == 0
         self.frames_done += n
 
     def _train(self) -> Any:
@@ -84,12 +92,20 @@ class TrainScreen(StepScreen):
         return self.wizard.train(recordings, progress=self._on_frames)
 
     def _progress(self) -> None:
+        if not self._training:  # a tick already queued when training ended
+            return
         bar = self.query_one(ProgressBar)
         bar.update(progress=min(100.0, 100.0 * self.frames_done / self.frames_total))
+        doing = "choosing lambda by cross-validation" if self.choosing_lambda else "tracking"
+        self.query_one("#verdict", Static).update(f"Training: {doing}...")
 
     def on_worker_state_changed(self, event: Worker.StateChanged) -> None:
         if event.worker.name != "train":
             return
+        if event.state in (WorkerState.SUCCESS, WorkerState.ERROR, WorkerState.CANCELLED):
+            self._training = False  # the verdict below replaces the training status
+            if self._ticker is not None:
+                self._ticker.stop()
         if event.state is WorkerState.SUCCESS:
             self.state.report = event.worker.result
             self.show_report(event.worker.result)
