@@ -11,7 +11,8 @@ estimate the test recordings on the one tracked stream (`bench_drift.estimate_sh
 lambda's test RMSE is known, "best on test" is the lambda an oracle would pick, and each
 selection rule is scored by the test RMSE of the lambda it picks from the calibration alone:
 
-- `loo`: leave one frame out (what `lam="auto"` does by default, and so `sonojoint train`);
+- `loo`: leave one frame out (`fit_ridge`'s default criterion; `sonojoint train` used it until
+  2026-12-17, h-block CV since);
 - `gcv`: generalized cross-validation;
 - `block 1 s`: leave 1 s blocks out; `h-block 4 s`: 4 s blocks (the paper's movement period)
   with 4 s withheld on each side, so no held-out frame is predicted from its own cycle;

@@ -4,7 +4,7 @@ Layout: an uncompressed-or-deflated NumPy `.npz` archive (a zip of `.npy` arrays
 `allow_pickle=False`, so loading can never run code) holding
 
 - `header`: UTF-8 JSON, with `format` ("sonojoint-model"), `version`, the tracker and filter
-  configuration, lambda, free-form metadata, and `sha256`;
+  configuration, free-form metadata, and `sha256` (lambda is the `ridge.lam` array);
 - `keyframes`: (K, H, W) uint8, keyframe 0 being the reference frame of the calibration;
 - `keyframe_points`: (K, n, 2) float32, the point positions in each keyframe;
 - `kept`: (n,) bool, the points the regression uses;

@@ -55,7 +55,8 @@ class RidgeInputError(InputError, ValueError):
 
 
 def default_lambda_grid(lo: float = 1e-2, hi: float = 1e5, num: int = 25) -> Float64Array:
-    """Log-spaced lambdas for ``lam="auto"``; the paper's 10 lies on the default grid."""
+    """Log-spaced lambdas for ``lam="auto"`` (by default 25 from 0.01 to 1e5, 0.29 decades
+    apart: neither the paper's 10 nor the common scale's 300 lies on it)."""
     if not (0.0 < lo < hi and np.isfinite(hi)) or num < 2:
         raise RidgeInputError(f"need 0 < lo < hi and num >= 2, got lo={lo}, hi={hi}, num={num}")
     return np.logspace(np.log10(lo), np.log10(hi), num)

@@ -11,6 +11,7 @@ from firmware_py.estimation.model_file import SavedModel, save_model
 from firmware_py.estimation.protocols import stream, within_trial
 from hal.errors import InputError
 
+from ..arguments import natural_int
 from ..progress import ProgressBar
 from ..report import result_table
 from ..simulation import simulated_session
@@ -46,13 +47,19 @@ def add_parser(subparsers: Any) -> None:
         ),
     )
     p.add_argument("--full", action="store_true", help="18 cycles, 512x512, 1000 points")
-    p.add_argument("--trials", type=int, default=5)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--trials", type=int, default=5, help="trials; trial 1 calibrates the stream (5)"
+    )
+    p.add_argument("--seed", type=natural_int, default=0, help="participant and phantom seed (0)")
     add_feature_arguments(p)
     p.add_argument("--no-loop", action="store_true", help="skip the firmware loop over CAN")
-    p.add_argument("--cycles", type=int, help="override: target cycles per trial")
-    p.add_argument("--size", type=int, help="override: frame side in px")
-    p.add_argument("--points", type=int, help="override: maximum tracked points")
+    for option, what, full in (
+        ("--cycles", "target cycles per trial", FULL["cycles"]),
+        ("--size", "frame side in px", FULL["size"]),
+        ("--points", "maximum tracked points", FULL["points"]),
+    ):
+        default = QUICK[option.removeprefix("--")]
+        p.add_argument(option, type=int, help=f"override: {what} ({default}; --full {full})")
     p.set_defaults(run=run)
 
 

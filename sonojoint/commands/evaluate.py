@@ -126,8 +126,17 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument(
         "--cutoff-hz", type=positive_float, default=3.0, help="filter cutoff (default 3 Hz)"
     )
-    p.add_argument("--period-s", type=positive_float, help="movement period, for cycle trimming")
-    p.add_argument("--max-points", type=positive_int, default=TrackerConfig.max_corners)
+    p.add_argument(
+        "--period-s",
+        type=positive_float,
+        help="movement period, for --within-trial's cycle trimming (default: none, no trimming)",
+    )
+    p.add_argument(
+        "--max-points",
+        type=positive_int,
+        default=TrackerConfig.max_corners,
+        help=f"points to track at most (default {TrackerConfig.max_corners})",
+    )
     add_feature_arguments(p)
     p.add_argument(
         "--json",

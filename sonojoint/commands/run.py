@@ -116,10 +116,10 @@ def add_parser(subparsers: Any) -> None:
         "else libusb)",
     )
     p.add_argument(
-        "--sim-seed", type=natural_int, default=0, help="sim: participant and phantom seed"
+        "--sim-seed", type=natural_int, default=0, help="sim: participant and phantom seed (0)"
     )
     p.add_argument(
-        "--sim-trial", type=natural_int, default=1, help="sim: trial index (0 calibrates)"
+        "--sim-trial", type=natural_int, default=1, help="sim: trial index (0 calibrates; 1)"
     )
     p.add_argument("--sim-cycles", type=positive_int, default=18, help="sim: cycles per trial (18)")
     p.set_defaults(run=run)
