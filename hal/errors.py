@@ -14,6 +14,10 @@ class InputError(SonojointError):
     """A file or argument given by the user cannot be used as it is."""
 
 
+class OutputError(SonojointError):
+    """A result could not be written (disk full, a file size limit, permissions)."""
+
+
 class DeviceError(SonojointError):
     """A device is missing, misbehaves, or stopped answering."""
 

@@ -10,6 +10,7 @@ import numpy as np
 import numpy.typing as npt
 
 from firmware_py.estimation.protocols import ProtocolResult
+from hal.atomic_file import replaced_atomically, write_text_atomically
 
 
 def result_table(result: ProtocolResult) -> str:
@@ -79,8 +80,7 @@ def _quality_summary(quality: npt.NDArray[np.float64] | None) -> dict[str, float
 
 
 def write_json(result: ProtocolResult, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result_dict(result), indent=2) + "\n")
+    write_text_atomically(path, json.dumps(result_dict(result), indent=2) + "\n")
 
 
 PAUSE_SHOWN_S = 0.5  # a pause in the recording, or between clips, takes this long in a plot
@@ -150,9 +150,7 @@ def write_figures(result: ProtocolResult, folder: Path) -> list[Path]:
     ax.set_title(f"{result.protocol}: RMSE {result.rmse_deg:.2f} deg, R^2 {result.r2:.3f}")
     ax.legend(loc="lower right")
     fig.tight_layout()
-    written.append(folder / "angle_over_time.png")
-    fig.savefig(written[-1], dpi=120)
-    plt.close(fig)
+    written.append(_save(fig, folder / "angle_over_time.png"))
 
     # 2. Estimated against measured, evaluated frames only, with y = x.
     fig, ax = plt.subplots(figsize=(5, 5))
@@ -169,9 +167,7 @@ def write_figures(result: ProtocolResult, folder: Path) -> list[Path]:
     ax.legend()
     ax.set_title("estimated vs measured")
     fig.tight_layout()
-    written.append(folder / "estimated_vs_measured.png")
-    fig.savefig(written[-1], dpi=120)
-    plt.close(fig)
+    written.append(_save(fig, folder / "estimated_vs_measured.png"))
 
     # 3. RMSE per evaluated clip.
     fig, ax = plt.subplots(figsize=(max(4, 0.6 * len(evaluated) + 2), 4))
@@ -180,10 +176,20 @@ def write_figures(result: ProtocolResult, folder: Path) -> list[Path]:
     ax.set_ylabel("RMSE (deg)")
     ax.set_title("RMSE per clip")
     fig.tight_layout()
-    written.append(folder / "rmse_per_clip.png")
-    fig.savefig(written[-1], dpi=120)
-    plt.close(fig)
+    written.append(_save(fig, folder / "rmse_per_clip.png"))
     return written
+
+
+def _save(fig: Any, path: Path) -> Path:
+    """`fig` as a PNG at `path`, replacing an earlier one whole or not at all; then closed."""
+    import matplotlib.pyplot as plt
+
+    try:
+        with replaced_atomically(path) as temporary:
+            fig.savefig(temporary, dpi=120)
+    finally:
+        plt.close(fig)
+    return path
 
 
 def plain_json(value: object) -> object:

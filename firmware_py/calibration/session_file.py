@@ -42,6 +42,7 @@ from typing import IO, Any, Self
 import numpy as np
 import numpy.typing as npt
 
+from hal.atomic_file import fsync_folder, replaced_atomically
 from hal.calibration import GoniometerCalibration
 from hal.clock import ClockAligner
 from hal.errors import InputError
@@ -80,26 +81,13 @@ def _utc_now() -> str:
     return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _write_json_atomic(path: Path, doc: dict[str, Any]) -> None:
     try:
         text = json.dumps(doc, indent=2, allow_nan=False) + "\n"
     except (TypeError, ValueError) as err:
         raise SessionFileError(f"{path}: metadata must be plain JSON ({err})") from err
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w") as handle:
-        handle.write(text)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
+    with replaced_atomically(path) as temporary:
+        temporary.write_text(text)
 
 
 class _TrialFiles:
@@ -267,7 +255,7 @@ class SessionWriter:
             }  # fmt: skip
             _write_json_atomic(folder / "trial.json", doc)
             self._trial = _TrialFiles(folder, doc)
-            _fsync_dir(self.root)
+            fsync_folder(self.root)
             self._recordings += 1
             self._takes[index] = take
             return number

@@ -33,8 +33,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,6 +41,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from hal.atomic_file import replaced_atomically
 from hal.errors import SonojointError
 
 from .estimator import Estimator, FeatureKind, SlipCompensator
@@ -144,13 +143,6 @@ def _digest(arrays: dict[str, np.ndarray], header: dict[str, Any]) -> str:
     return sha.hexdigest()
 
 
-def _umask() -> int:
-    """The process's umask (reading it means setting it: put it straight back)."""
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
 def save_model(path: Path | str, model: SavedModel) -> None:
     target = Path(path)
     arrays: dict[str, np.ndarray] = {
@@ -186,20 +178,9 @@ def save_model(path: Path | str, model: SavedModel) -> None:
     header["sha256"] = _digest(arrays, header)
     arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
 
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, temp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            # mkstemp makes the file 0600; a model is read by the firmware's service user too,
-            # so it gets the mode any new file would get under the umask.
-            os.fchmod(handle.fileno(), 0o666 & ~_umask())
-            np.savez_compressed(handle, **arrays)  # type: ignore[arg-type]
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(temp, target)
-    except BaseException:
-        Path(temp).unlink(missing_ok=True)
-        raise
+    with replaced_atomically(target) as temporary, temporary.open("wb") as handle:
+        # A handle, not the path: given a name without ".npz", numpy would append it.
+        np.savez_compressed(handle, **arrays)  # type: ignore[arg-type]
 
 
 def _decode_header(source: Path, raw: np.ndarray) -> dict[str, Any]:

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 from firmware_py.calibration.model_store import LiveProbe, ModelStore, check_live
 from firmware_py.runtime.loop import LoopConfig, RuntimeLoop, TimeBase
+from hal.atomic_file import write_text_atomically
 from hal.can_link import CanConfig, CanLink
 from hal.device import ProbeSource
 from hal.errors import InputError
@@ -39,7 +40,7 @@ from ..arguments import (
     positive_float,
     positive_int,
 )
-from ..outputs import check_output_file
+from ..outputs import check_output_file, writing
 
 if TYPE_CHECKING:
     from sim_devices.participant import ParticipantConfig
@@ -261,8 +262,9 @@ def run(args: argparse.Namespace) -> int:
             f"RMSE vs truth {e['rmse_deg']:.2f} deg over {e['n_compared']} frames"
         )
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(_plain(summary), indent=2, allow_nan=False) + "\n")
+        text = json.dumps(_plain(summary), indent=2, allow_nan=False) + "\n"
+        with writing(args.json, "--json"):
+            write_text_atomically(args.json, text)
         print(f"wrote {args.json}")
     return 0
 

@@ -22,10 +22,11 @@ from firmware_py.calibration.training import (
 )
 from firmware_py.estimation.model_file import save_model
 from firmware_py.estimation.tracking import TrackerConfig
+from hal.atomic_file import write_text_atomically
 from hal.errors import InputError
 
 from ..arguments import parse_lambda, positive_int
-from ..outputs import check_output_file, check_output_folder
+from ..outputs import check_output_file, check_output_folder, writing
 from ..progress import ProgressBar
 from ..report import plain_json, result_table
 from .evaluate import add_feature_arguments, estimator_config, feature_options
@@ -163,7 +164,8 @@ def run(args: argparse.Namespace) -> int:
     destination: str | None = None
     if report.refusal is None:
         if args.out is not None:
-            save_model(args.out, with_store_metadata(report.model, metadata))
+            with writing(args.out, "--out"):
+                save_model(args.out, with_store_metadata(report.model, metadata))
             destination = str(args.out)
             print(f"\nsaved the model to {args.out}")
         else:
@@ -174,8 +176,9 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         doc = {**report.summary(), "participant_id": metadata["participant_id"]}
         doc.update(saved_to=destination, skipped=skipped)
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(plain_json(doc), indent=2, allow_nan=False) + "\n")
+        text = json.dumps(plain_json(doc), indent=2, allow_nan=False) + "\n"
+        with writing(args.json, "--json"):
+            write_text_atomically(args.json, text)
         print(f"wrote {args.json}")
     if report.refusal is not None:
         raise ModelRefused(f"model refused, nothing saved: {report.refusal}")
