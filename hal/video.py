@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -112,9 +113,18 @@ class Clip:
             capture.release()
 
 
-def _read_columns(path: Path, needed: tuple[str, ...]) -> dict[str, FloatArray]:
+def _read_columns(
+    path: Path, needed: tuple[str, ...], optional: tuple[str, ...] = ()
+) -> dict[str, FloatArray]:
+    """The columns `needed`, and those of `optional` that the header has, as numbers.
+
+    Only these are parsed: any other column (a note, a torque channel) is left alone, so a
+    text value there cannot refuse the clip.
+    """
     try:
-        with path.open(newline="") as handle:
+        # "utf-8-sig" drops the byte-order mark that Excel writes, which would otherwise stick
+        # to the first column's name ("\ufeffframe") and hide that column.
+        with path.open(newline="", encoding="utf-8-sig") as handle:
             reader = csv.DictReader(handle)
             header = reader.fieldnames or []
             missing = [name for name in needed if name not in header]
@@ -122,9 +132,10 @@ def _read_columns(path: Path, needed: tuple[str, ...]) -> dict[str, FloatArray]:
                 raise InputError(
                     f"{path}: missing column(s) {', '.join(missing)} (has: {', '.join(header)})"
                 )
-            columns: dict[str, list[float]] = {name: [] for name in header}
+            used = [*needed, *(name for name in optional if name in header)]
+            columns: dict[str, list[float]] = {name: [] for name in used}
             for line, row in enumerate(reader, start=2):
-                for name in header:
+                for name in used:
                     value = row.get(name)
                     try:
                         columns[name].append(float(value) if value not in (None, "") else math.nan)
@@ -132,15 +143,37 @@ def _read_columns(path: Path, needed: tuple[str, ...]) -> dict[str, FloatArray]:
                         raise InputError(
                             f"{path}:{line}: {name}={value!r} is not a number"
                         ) from None
+    except UnicodeDecodeError:
+        raise InputError(f"{path} is not a UTF-8 text CSV (save it as CSV UTF-8)") from None
+    except csv.Error as err:
+        raise InputError(f"{path}: not a readable CSV ({err})") from None
     except OSError as err:
         raise InputError(f"{path}: cannot read ({err.strerror})") from None
     arrays = {name: np.asarray(values, dtype=np.float64) for name, values in columns.items()}
-    for name in needed:
+    for name in used:
         if len(arrays[name]) == 0:
             raise InputError(f"{path}: no data rows")
         if not np.all(np.isfinite(arrays[name])):
             raise InputError(f"{path}: column {name} has empty or non-numeric values")
     return arrays
+
+
+def _opencv_name(path: Path) -> str:
+    """The path as OpenCV must be given it, or an InputError if OpenCV cannot take it.
+
+    OpenCV converts the name to UTF-8 and crashes the process (a segfault, nothing printed)
+    when it cannot: a name whose bytes are not UTF-8 comes to Python with surrogate escapes.
+    Under a non-UTF-8 locale (LC_ALL=C) even a valid UTF-8 name does, so OpenCV is given the
+    name decoded from its bytes rather than `str(path)`; the bytes are then the same on disk.
+    """
+    try:
+        return os.fsencode(path).decode("utf-8")
+    except UnicodeError:
+        # The bad bytes escaped ("lat\\udce9n1.mp4"), so that printing the message cannot fail.
+        shown = str(path).encode("utf-8", "backslashreplace").decode("utf-8")
+        raise InputError(
+            f"{shown}: its name is not valid UTF-8; OpenCV cannot open it: rename the file"
+        ) from None
 
 
 def _capture(path: Path) -> cv2.VideoCapture:
@@ -151,7 +184,7 @@ def _capture(path: Path) -> cv2.VideoCapture:
     `evaluate`'s stream ran about 3 % faster with one (156-161 against 153-157 frames/s, five
     runs each, alternating, 2026-12-17).
     """
-    return cv2.VideoCapture(str(path), cv2.CAP_ANY, [cv2.CAP_PROP_N_THREADS, 1])
+    return cv2.VideoCapture(_opencv_name(path), cv2.CAP_ANY, [cv2.CAP_PROP_N_THREADS, 1])
 
 
 def _probe_video(path: Path) -> tuple[int, int, int, float]:
@@ -185,7 +218,7 @@ def open_clip(video_path: Path | str, roi: Roi | None = None) -> Clip:
     csv_path = video.with_suffix(".csv")
     if not csv_path.is_file():
         raise InputError(f"{video}: no angle file {csv_path.name} beside it")
-    columns = _read_columns(csv_path, ("time_s", "angle_deg"))
+    columns = _read_columns(csv_path, ("time_s", "angle_deg"), optional=("frame",))
 
     if "frame" in columns:
         t_s, angle_deg = columns["time_s"], columns["angle_deg"]
@@ -199,9 +232,10 @@ def open_clip(video_path: Path | str, roi: Roi | None = None) -> Clip:
         angle_deg = resample_log(columns["time_s"], columns["angle_deg"], t_s, csv_path)
 
     if count > 0 and count != len(t_s):
+        # Times from the frame rate always match the count, so they come from one of the CSVs.
+        times_csv = csv_path if "frame" in columns else video.with_suffix(".frames.csv")
         raise InputError(
-            f"{video}: the video has {count} frames but {len(t_s)} frame times "
-            f"({csv_path.name if 'frame' in columns else 'frame times'})"
+            f"{video}: the video has {count} frames but {len(t_s)} frame times ({times_csv.name})"
         )
     if np.any(np.diff(t_s) <= 0):
         raise InputError(f"{csv_path}: time_s must increase from frame to frame")
