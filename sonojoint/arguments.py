@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 from typing import Literal
 
 from hal.errors import InputError
@@ -17,8 +18,8 @@ def parse_lambda(text: str) -> float | Literal["auto"]:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number or 'auto', got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError("lambda must be > 0")
+    if not (value > 0 and math.isfinite(value)):  # NaN fails both
+        raise argparse.ArgumentTypeError(f"lambda must be a finite number > 0, got {text!r}")
     return value
 
 

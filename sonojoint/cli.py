@@ -11,6 +11,7 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from hal.errors import SonojointError
 
@@ -32,22 +33,35 @@ COMMANDS = (
 )
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+class OneLineParser(argparse.ArgumentParser):
+    """A usage error in one line, as every other bad input: argparse would print the whole
+    usage block before it (ten lines for evaluate), which buries the line that matters."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def build_parser() -> OneLineParser:
+    parser = OneLineParser(
         prog="sonojoint",
         description="Continuous wrist-angle estimation from forearm ultrasound.",
     )
     parser.add_argument("--version", action="version", version=f"sonojoint {__version__}")
-    subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    subparsers = parser.add_subparsers(
+        dest="command", required=True, metavar="COMMAND", parser_class=OneLineParser
+    )
     for name in COMMANDS:
         module = importlib.import_module(f"sonojoint.commands.{name}")
         module.add_parser(subparsers)
+    parser.set_defaults(commands=subparsers.choices)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # the command's own parser says so, so that the line names the command
+        args.commands[args.command].error(f"unrecognized arguments: {' '.join(unknown)}")
     try:
         code: int = args.run(args)
     except SonojointError as err:

@@ -25,9 +25,11 @@ def _usage_error(command: str, option: str, value: str, capsys: pytest.CaptureFi
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err
-    last = err.strip().splitlines()[-1]
-    assert last.startswith(f"sonojoint {command}: error: argument {option}: "), last
-    return last
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err  # no usage block before it
+    assert lines[0].startswith(f"sonojoint {command}: error: argument {option}: "), lines[0]
+    assert lines[0].endswith(f"(see sonojoint {command} --help)")
+    return lines[0]
 
 
 @pytest.mark.parametrize("command", ["evaluate", "run"])
@@ -50,7 +52,16 @@ def test_a_bad_usb_id(
 
 
 @pytest.mark.parametrize("command", ["evaluate", "train", "calibrate"])
-@pytest.mark.parametrize(("text", "says"), [("abc", "a number or 'auto'"), ("0", "must be > 0")])
+@pytest.mark.parametrize(
+    ("text", "says"),
+    [
+        ("abc", "a number or 'auto'"),
+        ("0", "a finite number > 0, got '0'"),
+        ("inf", "a finite number > 0, got 'inf'"),
+        ("1e400", "a finite number > 0, got '1e400'"),
+        ("nan", "a finite number > 0, got 'nan'"),
+    ],
+)
 def test_a_bad_lambda(
     command: str, text: str, says: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -82,3 +93,16 @@ def test_a_number_out_of_its_range(
     command: str, option: str, text: str, says: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
     assert says in _usage_error(command, option, text, capsys)
+
+
+@pytest.mark.parametrize("command", ["demo", "simulate", "evaluate"])
+def test_an_unknown_option_names_its_command_in_one_line(
+    command: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main([command, *BEFORE.get(command, []), "--bogus"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err == (
+        f"sonojoint {command}: error: unrecognized arguments: --bogus "
+        f"(see sonojoint {command} --help)\n"
+    )

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
+import stat
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -187,3 +191,96 @@ def test_a_pause_inside_a_clip_is_drawn_as_a_break_not_a_line() -> None:
     steps = np.diff(shown[kept])
     assert steps[3] == pytest.approx(PAUSE_SHOWN_S)  # the 9 s rest, shortened
     assert np.allclose(np.delete(steps, 3), 1 / 63) and shown[0] == 2.0
+
+
+def test_the_same_clip_twice_is_refused(
+    stream_clips: list[Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    """It would test the model on its own calibration: given twice, under any spelling."""
+    first = stream_clips[0]
+    again = first.parent / ".." / first.parent.name / first.name
+    line = _error_line(capsys, ["evaluate", str(first), str(again), "--calibrate", "1"])
+    assert "given twice" in line
+
+
+def test_clips_of_two_sizes_are_refused_for_one_stream(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    clips = [moving_clip(tmp_path, "small", n=70), moving_clip(tmp_path, "big", n=70, size=160)]
+    line = _error_line(capsys, ["evaluate", *map(str, clips), "--calibrate", "1"])
+    assert "big has 160x160 px frames, small 128x128 px" in line
+
+
+def test_a_cap_under_the_calibration_minimum_is_refused_as_the_cap(
+    stream_clips: list[Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["evaluate", *map(str, stream_clips), "--calibrate", "1", "--max-points", "49"]
+    assert "--max-points 49: a calibration needs at least 50 points" in _error_line(capsys, argv)
+
+
+def test_outputs_never_overwrite_an_input_or_each_other(
+    stream_clips: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    base = ["evaluate", *map(str, stream_clips), "--calibrate", "1"]
+    angle_csv = stream_clips[1].with_suffix(".csv")
+    before = angle_csv.read_bytes()
+    assert "would overwrite the input" in _error_line(capsys, [*base, "--json", str(angle_csv)])
+    assert angle_csv.read_bytes() == before
+    same = str(tmp_path / "out" / "x")
+    line = _error_line(capsys, [*base, "--json", same, "--save-model", same])
+    assert "--save-model" in line and "would overwrite --json" in line
+
+
+def test_an_output_that_is_not_a_regular_file_is_refused(
+    stream_clips: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)  # writing a JSON into it would wait forever for a reader
+    argv = ["evaluate", *map(str, stream_clips), "--calibrate", "1", "--json", str(fifo)]
+    assert "is not a regular file" in _error_line(capsys, argv)
+    assert stat.S_ISFIFO(fifo.stat().st_mode)
+
+
+def test_a_failed_write_keeps_the_earlier_result_whole(
+    stream_clips: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Over a file size limit the JSON cannot be written: one line, and the old one stays."""
+    earlier = tmp_path / "r.json"
+    earlier.write_text('{"earlier": true}\n')
+    argv = [
+        "evaluate", *map(str, stream_clips), "--calibrate", "1", "--max-points", "200",
+        "--json", str(earlier),
+    ]  # fmt: skip
+    script = (
+        "import resource, signal, sys\n"
+        "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"  # EFBIG instead of being killed
+        "resource.setrlimit(resource.RLIMIT_FSIZE, (4, 4))\n"  # 4 bytes: no JSON fits
+        "from sonojoint.cli import main\n"
+        f"sys.exit(main({argv!r}))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert done.returncode == 2, done.stderr
+    err = done.stderr.strip().splitlines()
+    assert "Traceback" not in done.stderr and len(err) <= 2  # the progress line, then the error
+    assert (
+        err[-1].startswith("sonojoint evaluate: error: --json")
+        and "could not be written" in err[-1]
+    )
+    assert earlier.read_text() == '{"earlier": true}\n'
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".r.json")] == []
+
+
+def test_a_test_clip_hardly_tracked_gets_a_warning(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Noise after a textured calibration: a result, but one line says not to trust it."""
+    from .synthetic import write_clip
+
+    calibration = moving_clip(tmp_path, "cal", n=130)
+    rng = np.random.default_rng(0)
+    noise = [rng.integers(0, 256, (128, 128), dtype=np.uint8) for _ in range(40)]
+    t_s = 130 / 63 + np.arange(40) / 63
+    test = write_clip(tmp_path, "noise", noise, t_s, 30 * np.sin(np.pi * t_s))
+    assert main(["evaluate", str(calibration), str(test), "--calibrate", "1"]) == 0
+    warning = capsys.readouterr().err.strip().splitlines()[-1]
+    assert warning.startswith("sonojoint evaluate: warning: noise: mean quality")

@@ -58,7 +58,15 @@ def test_none_is_identity() -> None:
     assert filter_offline(x, FilterConfig("none"), FS) is x
 
 
-@pytest.mark.parametrize("cutoff_hz", [0.0, 31.5, 40.0])
+@pytest.mark.parametrize("cutoff_hz", [0.0, 1e-9, 0.009, 31.5, 40.0])
 def test_a_cutoff_the_frame_rate_cannot_carry_is_an_input_error(cutoff_hz: float) -> None:
     with pytest.raises(InputError, match="below half the frame rate"):
         FilterConfig(kind="causal", cutoff_hz=cutoff_hz).sos(63.0)
+
+
+def test_the_zero_phase_filter_on_too_few_frames_is_an_input_error() -> None:
+    """sosfiltfilt reflects 15 frames at each end (order 4): a shorter clip has none to spare."""
+    config = FilterConfig("zerophase")
+    assert filter_offline(np.zeros((16, 3)), config, FS).shape == (16, 3)
+    with pytest.raises(InputError, match="needs more than 15 frames, got 15"):
+        filter_offline(np.zeros((15, 3)), config, FS)

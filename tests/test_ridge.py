@@ -481,3 +481,12 @@ def test_common_scale_keeps_a_barely_moving_feature_from_amplifying_its_drift() 
     }
     assert jump[False] > 100.0  # hundreds of degrees from its own scale
     assert jump[True] < 0.1 * jump[False]
+
+
+def test_a_lambda_too_small_for_a_singular_gram_matrix_is_an_input_error() -> None:
+    """More features than rounding can separate from zero: Cholesky fails, one line says why."""
+    X = np.tile(np.arange(30.0)[:, None], (1, 8))  # eight equal columns: a rank-1 Gram matrix
+    y = np.arange(30.0)
+    assert fit_ridge(X, y, 1e-6).lam == 1e-6
+    with pytest.raises(RidgeInputError, match="not positive definite at lambda 1e-300"):
+        fit_ridge(X, y, 1e-300)

@@ -307,3 +307,15 @@ def test_lost_points_are_left_out_of_lk_and_the_others_land_where_a_full_pass_pu
     assert not healthy[lost].any() and healthy.sum() > 0.7 * tracker.n_points
     np.testing.assert_array_equal(tracker.points[healthy], full[healthy])
     np.testing.assert_array_equal(tracker.points[lost], start[lost])  # kept where they were lost
+
+
+def test_a_frame_of_another_size_is_a_clear_error() -> None:
+    """LK would assert deep in OpenCV: a clip of another size does not belong to this stream."""
+    reference = texture(128, seed=1)
+    tracker = PointTracker(reference, TrackerConfig(max_corners=100))
+    with pytest.raises(
+        InputError, match="a frame of 160x128 px, but the calibration's are 128x128"
+    ):
+        tracker.track(np.zeros((128, 160), np.uint8), 0.0)
+    with pytest.raises(InputError, match="160x128"):
+        tracker.reacquire(np.zeros((128, 160), np.uint8))

@@ -29,6 +29,11 @@ class FilterInputError(InputError, ValueError):
     """A filter that cannot be designed at this frame rate (a cutoff at or past Nyquist)."""
 
 
+# A lower cutoff is no movement filter (a period of minutes), and near 1e-9 Hz the design's
+# steady state cannot be solved for (scipy's lfilter_zi: a singular matrix).
+MIN_CUTOFF_HZ = 0.01
+
+
 @dataclass(frozen=True)
 class FilterConfig:
     """Which low-pass, and its Butterworth design."""
@@ -38,10 +43,10 @@ class FilterConfig:
     order: int = 4
 
     def sos(self, fs_hz: float) -> FloatArray:
-        if not 0 < self.cutoff_hz < fs_hz / 2:
+        if not MIN_CUTOFF_HZ <= self.cutoff_hz < fs_hz / 2:
             raise FilterInputError(
-                f"filter cutoff {self.cutoff_hz:g} Hz must lie in (0, {fs_hz / 2:.4g}) Hz, below "
-                "half the frame rate"
+                f"filter cutoff {self.cutoff_hz:g} Hz must lie in [{MIN_CUTOFF_HZ:g}, "
+                f"{fs_hz / 2:.4g}) Hz, below half the frame rate"
             )
         return signal.butter(self.order, self.cutoff_hz, fs=fs_hz, output="sos")  # type: ignore[no-any-return]
 
@@ -57,6 +62,16 @@ def filter_offline(series: FloatArray, config: FilterConfig, fs_hz: float) -> Fl
         return series
     sos = config.sos(fs_hz)
     if config.kind == "zerophase":
+        # sosfiltfilt pads each end by reflection, as many frames as its default padlen (its
+        # formula): a shorter series has nothing to reflect.
+        padlen = 3 * (
+            2 * len(sos) + 1 - min(int((sos[:, 2] == 0).sum()), int((sos[:, 5] == 0).sum()))
+        )
+        if series.shape[0] <= padlen:
+            raise FilterInputError(
+                f"the zero-phase filter needs more than {padlen} frames, got {series.shape[0]} "
+                "(a longer clip, or no filter)"
+            )
         return signal.sosfiltfilt(sos, series, axis=0)  # type: ignore[no-any-return]
     return CausalFilter(sos, series.shape[1:], series[0]).process(series)
 

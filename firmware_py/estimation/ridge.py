@@ -339,7 +339,12 @@ def _cholesky_fit(
     gram = Z @ Z.T if kernel else Z.T @ Z
     gram.flat[:: gram.shape[0] + 1] += lam
     # The transpose is an F-ordered view of the symmetric product: factored in place, no copy.
-    factor = sla.cho_factor(gram.T, lower=True, overwrite_a=True, check_finite=False)
+    try:
+        factor = sla.cho_factor(gram.T, lower=True, overwrite_a=True, check_finite=False)
+    except np.linalg.LinAlgError:  # lam too small for the rounding of a singular Gram matrix
+        raise RidgeInputError(
+            f"the ridge system is not positive definite at lambda {lam:g}: use a larger lambda"
+        ) from None
     if kernel:
         alpha: Float64Array = sla.cho_solve(factor, t, check_finite=False)
         if not keep_downdate:

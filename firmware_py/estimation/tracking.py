@@ -338,6 +338,7 @@ class PointTracker:
         registration) is left to `register`, so that a caller with a deadline can send its
         estimate first: the device does (runtime/loop.py), and so the offline protocols do too.
         """
+        self._check_size(frame)
         # A pause, or time going back (clips given out of their recorded order): either way
         # this frame does not follow the last one.
         step_s = None if t_s is None or self._previous_t_s is None else t_s - self._previous_t_s
@@ -356,6 +357,15 @@ class PointTracker:
         self._previous = frame
         return step
 
+    def _check_size(self, frame: GreyImage) -> None:
+        """LK needs the keyframes' size: another one is a clip or crop that does not belong."""
+        if frame.shape != self.reference.shape:
+            (h, w), (rh, rw) = frame.shape[:2], self.reference.shape
+            raise InputError(
+                f"a frame of {w}x{h} px, but the calibration's are {rw}x{rh} px: every clip of "
+                "one stream needs the same size (crop them alike)"
+            )
+
     def _keyframe_looks_closer(self, frame: GreyImage) -> bool:
         """After a pause: does some keyframe look more like `frame` than the last frame does?"""
         thumb = _thumbnail(frame)
@@ -368,6 +378,7 @@ class PointTracker:
         `frame` becomes the previous frame, so that the next `update` tracks from it: called
         on its own (start-up registration), it must not leave frame-to-frame LK starting from
         an older image with points placed for this one."""
+        self._check_size(frame)
         index = self.keyframes.nearest_by_look(frame)
         moved, ok = self._lk_pass(self.keyframes.images[index], frame, self.keyframes.points[index])
         self.lk_residual = self._median_error(ok)

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 from pathlib import Path
 from typing import Any, Literal, cast
+
+import numpy as np
 
 from firmware_py.estimation.estimator import COMMON_SCALE_LAMBDA, PAPER_LAMBDA, EstimatorConfig
 from firmware_py.estimation.field import FieldConfig
@@ -17,7 +20,7 @@ from hal.errors import InputError
 from hal.video import open_clip
 
 from ..arguments import parse_lambda, parse_roi, positive_float, positive_int
-from ..outputs import check_output_file, check_output_folder
+from ..outputs import check_apart, check_output_file, check_output_folder, writing
 from ..progress import ProgressBar
 from ..report import result_table, write_figures, write_json
 
@@ -163,12 +166,30 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(
             f"--calibrate {args.calibrate}: need 1 <= N < the number of clips ({len(args.clips)})"
         )
+    if args.max_points < TrackerConfig.min_points:
+        raise InputError(
+            f"--max-points {args.max_points}: a calibration needs at least "
+            f"{TrackerConfig.min_points} points"
+        )
+    check_clips_apart(args.clips)
     for option, path in (("--json", args.json), ("--save-model", args.save_model)):
         if path is not None:
             check_output_file(path, option)
     if args.report is not None:
         check_output_folder(args.report, "--report")
+    check_apart(
+        {"--json": args.json, "--save-model": args.save_model},
+        [file for clip in args.clips for file in clip_files(clip)],
+    )
     clips = [open_clip(path, args.roi) for path in args.clips]
+    if args.calibrate is not None:  # one stream, one tracker: one image size
+        first = clips[0]
+        for clip in clips[1:]:
+            if clip.frame_size != first.frame_size:
+                raise InputError(
+                    f"{clip.name} has {_size(clip.frame_size)} frames, {first.name} "
+                    f"{_size(first.frame_size)}: one stream needs one size (crop with --roi)"
+                )
     kind = args.filter or ("zerophase" if args.within_trial else "none")
     if args.calibrate is not None and kind == "zerophase":
         raise InputError("the stream protocol is causal: use --filter none or causal")
@@ -190,11 +211,15 @@ def run(args: argparse.Namespace) -> int:
         fs_hz = frame_rate_hz(clips[0].t_s)
         result.extra["filter_delay_ms_at_0.25Hz"] = 1000 * delay_s(filter_config, fs_hz, 0.25)
     print(result_table(result))
+    warn_untracked(result)
     if args.json:
-        write_json(result, args.json)
+        with writing(args.json, "--json"):
+            write_json(result, args.json)
         print(f"wrote {args.json}")
     if args.report:
-        for path in write_figures(result, args.report):
+        with writing(args.report, "--report"):
+            figures = write_figures(result, args.report)
+        for path in figures:
             print(f"wrote {path}")
     if args.save_model:
         metadata = {
@@ -204,6 +229,45 @@ def run(args: argparse.Namespace) -> int:
             "lambda": result.lam,
             "calibration_rmse_deg": result.clips[0].rmse_deg,
         }
-        save_model(args.save_model, SavedModel.from_estimator(estimator, metadata))
+        with writing(args.save_model, "--save-model"):
+            save_model(args.save_model, SavedModel.from_estimator(estimator, metadata))
         print(f"wrote {args.save_model}")
     return 0
+
+
+# A test clip whose frames average under this quality was hardly tracked (docs/can.md
+# "Quality": on the real splits the mean is 0.9; a probe off the skin gives under 0.1).
+LOW_QUALITY = 0.5
+
+
+def warn_untracked(result: ProtocolResult) -> None:
+    """One line on stderr per estimated clip of low mean quality: its RMSE is no result."""
+    for clip in result.evaluated():
+        if clip.quality is None or not np.isfinite(clip.quality).any():
+            continue
+        mean = float(np.nanmean(clip.quality))
+        if mean < LOW_QUALITY:
+            print(
+                f"sonojoint evaluate: warning: {clip.name}: mean quality {mean:.2f} (points "
+                "lost, or frames unlike the calibration's): its RMSE says little",
+                file=sys.stderr,
+            )
+
+
+def check_clips_apart(paths: list[Path]) -> None:
+    """Each clip once: the same file twice would test a model on its own calibration."""
+    seen: dict[Path, Path] = {}
+    for path in paths:
+        where = path.resolve()
+        if where in seen:
+            raise InputError(f"{path}: the same clip as {seen[where]}, given twice")
+        seen[where] = path
+
+
+def clip_files(video: Path) -> list[Path]:
+    """The files a clip is read from: the video, its CSV and its frame times (if present)."""
+    return [video, video.with_suffix(".csv"), video.with_suffix(".frames.csv")]
+
+
+def _size(frame_size: tuple[int, int]) -> str:
+    return f"{frame_size[0]}x{frame_size[1]} px"
