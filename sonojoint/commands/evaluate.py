@@ -235,7 +235,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-# A test clip whose frames average under this quality was hardly tracked. The 19 test clips of
+# A test clip whose frames average under this quality was hardly tracked. The 22 test clips of
 # the 12 real splits average 0.48-0.90 (2026-12-17, the default estimator); noise after a
 # textured calibration 0.0004 (tests/test_cli_evaluate.py).
 LOW_QUALITY = 0.2
