@@ -23,6 +23,7 @@ from firmware_py.estimation.ridge import (
     fit_ridge,
 )
 from firmware_py.estimation.ridge_cv import BlockRoute, Spectrum, block_squares, check_blocks
+from hal.errors import InputError
 
 Arr = npt.NDArray[np.float64]
 Index = npt.NDArray[np.intp]
@@ -490,3 +491,10 @@ def test_a_lambda_too_small_for_a_singular_gram_matrix_is_an_input_error() -> No
     assert fit_ridge(X, y, 1e-6).lam == 1e-6
     with pytest.raises(RidgeInputError, match="not positive definite at lambda 1e-300"):
         fit_ridge(X, y, 1e-300)
+
+
+def test_r2_on_one_frame_says_there_are_too_few_not_that_the_angle_is_flat() -> None:
+    with pytest.raises(InputError, match="R\\^2 needs at least 2 frames, got 1"):
+        r2([10.0], [9.0])
+    with pytest.raises(InputError, match="does not vary"):
+        r2([10.0, 10.0], [9.0, 11.0])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import numpy as np
@@ -319,3 +320,12 @@ def test_a_frame_of_another_size_is_a_clear_error() -> None:
         tracker.track(np.zeros((128, 160), np.uint8), 0.0)
     with pytest.raises(InputError, match="160x128"):
         tracker.reacquire(np.zeros((128, 160), np.uint8))
+
+
+def test_with_no_healthy_point_the_distances_are_nan_without_a_warning() -> None:
+    configurations = np.zeros((3, 4, 2), np.float32)
+    points = np.ones((4, 2), np.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # numpy's 0/0 warning would end up on the user's stderr
+        distances = configuration_distances(configurations, points, np.zeros(4, bool), False)
+    assert distances.shape == (3,) and np.isnan(distances).all()

@@ -46,6 +46,8 @@ def r2(y_true: npt.ArrayLike, y_pred: npt.ArrayLike) -> float:
     that looks like a result.
     """
     t, p = _pair(y_true, y_pred)
+    if t.size < 2:
+        raise MetricInputError(f"R^2 needs at least 2 frames, got {t.size}")
     ss_tot = float(np.sum((t - t.mean()) ** 2))
     if ss_tot == 0.0:
         raise MetricInputError("R^2 is undefined: the true angle does not vary")

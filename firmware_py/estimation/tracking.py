@@ -148,6 +148,10 @@ def configuration_distances(
     matrix-vector product with 0/1 weights: indexing the healthy points out of every
     configuration would copy them. `out` (same shape as `configurations`) is scratch space."""
     n_healthy = int(healthy.sum())
+    if n_healthy == 0:
+        # No point to compare by: NaN, which compares false, so that no keyframe is added
+        # for it (the 0/0 it used to be, without numpy's warning on stderr).
+        return np.full(len(configurations), np.nan, dtype=np.float32)
     diff = np.subtract(configurations, points, out=out)
     if shift_free:
         shift = np.einsum("knc,n->kc", diff, healthy.astype(np.float32)) / n_healthy
