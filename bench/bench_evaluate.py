@@ -79,7 +79,7 @@ def write_clip(recording: ArrayRecording, folder: Path) -> Path:
 
 
 @contextlib.contextmanager
-def timed_fits(record: list[tuple[float, Any, Any]]) -> Iterator[None]:
+def timed_fits(record: list[tuple[float, Any, Any, Any]]) -> Iterator[None]:
     """Time every `fit_ridge` the calibrator makes, keeping its inputs."""
     namespace = vars(lambda_choice_module)  # where `Calibrator.fit`'s choice calls it
     inner = namespace["fit_ridge"]
@@ -87,7 +87,7 @@ def timed_fits(record: list[tuple[float, Any, Any]]) -> Iterator[None]:
     def wrapper(X: Any, y: Any, lam: Any = 10.0, **kwargs: Any) -> RidgeModel:
         t0 = time.perf_counter()
         model: RidgeModel = inner(X, y, lam, **kwargs)
-        record.append((time.perf_counter() - t0, X, y))
+        record.append((time.perf_counter() - t0, X, y, model.lam))
         return model
 
     namespace["fit_ridge"] = wrapper
@@ -174,7 +174,7 @@ def run(repeats: int = 3) -> dict[str, Any]:
         clips = [open_clip(p) for p in paths]
         n_frames = sum(c.n_frames for c in clips)
         results: dict[str, list[float]] = {"decode": [], "decode_bare_lk": [], "stream": []}
-        fits: list[tuple[float, Any, Any]] = []
+        fits: list[tuple[float, Any, Any, Any]] = []
         rmse: list[float] = []
         work_s: dict[str, list[float]] = {"decode_bare_lk": [], "stream": []}
         jobs: dict[str, Callable[[], object]] = {
@@ -225,8 +225,9 @@ def run(repeats: int = 3) -> dict[str, Any]:
         "work": work,
         "ridge": {
             "shape": list(np.shape(X)),
-            "fit_lam10_s": fit_s,
-            "fit_lam10_share": fit_s / stream_s,
+            "lambda": fits[-1][3],
+            "fit_fixed_s": fit_s,
+            "fit_fixed_share": fit_s / stream_s,
             "fit_auto_s": auto,
             "fit_auto_share": auto / (stream_s - fit_s + auto),
         },
@@ -258,8 +259,8 @@ def report(result: dict[str, Any]) -> None:
         print(cli)
     r = result["ridge"]
     print(
-        f"ridge fit inside stream ({r['shape'][0]}x{r['shape'][1]}): lambda 10 "
-        f"{r['fit_lam10_s'] * 1e3:.0f} ms = {r['fit_lam10_share']:.1%} of the run; lam='auto' "
+        f"ridge fit inside stream ({r['shape'][0]}x{r['shape'][1]}): lambda {r['lambda']:g} "
+        f"{r['fit_fixed_s'] * 1e3:.0f} ms = {r['fit_fixed_share']:.1%} of the run; lam='auto' "
         f"{r['fit_auto_s'] * 1e3:.0f} ms would be {r['fit_auto_share']:.1%} of it"
     )
     print(
