@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 from typing import NoReturn
@@ -16,6 +17,11 @@ from typing import NoReturn
 from hal.errors import SonojointError
 
 from . import __version__
+
+# FFmpeg's own log lines ("moov atom not found", "overread 8") would come before the one line
+# that says what is wrong with the file; quiet unless someone asks for them (set before any
+# command imports OpenCV, which reads it once).
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 
 # Order is the order shown in --help.
 COMMANDS = (

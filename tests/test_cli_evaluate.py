@@ -284,3 +284,20 @@ def test_a_test_clip_hardly_tracked_gets_a_warning(
     assert main(["evaluate", str(calibration), str(test), "--calibrate", "1"]) == 0
     warning = capsys.readouterr().err.strip().splitlines()[-1]
     assert warning.startswith("sonojoint evaluate: warning: noise: mean quality")
+
+
+def test_a_video_ffmpeg_cannot_read_is_one_line_without_ffmpegs_own_log(tmp_path: Path) -> None:
+    """FFmpeg writes to the process's stderr itself; the command keeps it quiet."""
+    fake = tmp_path / "fake.mp4"
+    fake.write_text("not a video\n")
+    fake.with_suffix(".csv").write_text("frame,time_s,angle_deg\n0,0.0,1.0\n")
+    other = moving_clip(tmp_path, "c1", n=20)
+    env = {k: v for k, v in os.environ.items() if k != "OPENCV_FFMPEG_LOGLEVEL"}
+    done = subprocess.run(
+        [sys.executable, "-m", "sonojoint", "evaluate", str(fake), str(other), "--calibrate", "1"],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
+    assert done.returncode == 2
+    assert done.stderr.count("\n") == 1 and "OpenCV cannot open" in done.stderr, done.stderr
