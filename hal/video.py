@@ -158,7 +158,7 @@ def _read_columns(
     return arrays
 
 
-def _opencv_name(path: Path) -> str:
+def opencv_name(path: Path) -> str:
     """The path as OpenCV must be given it, or an InputError if OpenCV cannot take it.
 
     OpenCV converts the name to UTF-8 and crashes the process (a segfault, nothing printed)
@@ -184,7 +184,7 @@ def _capture(path: Path) -> cv2.VideoCapture:
     `evaluate`'s stream ran about 3 % faster with one (156-161 against 153-157 frames/s, five
     runs each, alternating, 2026-12-17).
     """
-    return cv2.VideoCapture(_opencv_name(path), cv2.CAP_ANY, [cv2.CAP_PROP_N_THREADS, 1])
+    return cv2.VideoCapture(opencv_name(path), cv2.CAP_ANY, [cv2.CAP_PROP_N_THREADS, 1])
 
 
 def _probe_video(path: Path) -> tuple[int, int, int, float]:

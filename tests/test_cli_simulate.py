@@ -45,7 +45,7 @@ def test_refuses_an_outdir_with_earlier_trials(
         (tmp_path / name).write_bytes(f"old {name}".encode())
     assert main(["simulate", str(tmp_path), "--trials", "1", "--seed", "2", *SMALL]) == 2
     line = _one_error_line(capsys)
-    assert f"OUTDIR {tmp_path}: holds trial files from an earlier run" in line, line
+    assert f"OUTDIR {tmp_path}: holds clip files from an earlier run" in line, line
     assert _listing(tmp_path) == set(earlier)
     for name in earlier:
         assert (tmp_path / name).read_bytes() == f"old {name}".encode()

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from hal.errors import InputError
-from hal.video import Roi, _opencv_name, open_clip
+from hal.video import Roi, opencv_name, open_clip
 
 from .synthetic import moving_clip, texture, write_clip
 
@@ -236,13 +236,13 @@ def test_frames_csv_with_too_few_rows_is_named(tmp_path: Path) -> None:
 def test_a_name_opencv_cannot_take_is_refused_before_opencv_sees_it(name: str) -> None:
     """OpenCV segfaults on such a name, so the check runs here without OpenCV."""
     with pytest.raises(InputError, match=r"its name is not valid UTF-8.*rename the file") as err:
-        _opencv_name(Path(name))
+        opencv_name(Path(name))
     str(err.value).encode("utf-8")  # the message itself can be printed
 
 
 def test_opencv_gets_the_name_as_utf8_whatever_the_locale() -> None:
     # What a C locale makes of the UTF-8 name "café.avi": the bytes as surrogate escapes.
-    assert _opencv_name(Path("/clips/caf\udcc3\udca9.avi")) == "/clips/caf\xe9.avi"
+    assert opencv_name(Path("/clips/caf\udcc3\udca9.avi")) == "/clips/caf\xe9.avi"
 
 
 _OPEN_CLIP = """

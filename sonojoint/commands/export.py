@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import argparse
-import csv
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from firmware_py.calibration.session_file import TrialRecording, open_session
 from hal.errors import InputError
 
-from ..outputs import check_output_folder
+from ..clip_files import check_no_clips, write_clip
+from ..outputs import check_output_folder, writing
 
 HELP = """\
 Writes each complete trial of the session folder SESSION (made by `sonojoint record`) as
@@ -27,7 +26,9 @@ and the time since the trial began. That is the import format of `sonojoint eval
   sonojoint evaluate out/clips/trial1.mkv out/clips/trial2.mkv --calibrate 1
 
 Trials that were redone, aborted or cut short by a crash are left out unless --all is given
-(their clips then carry the status in the name, e.g. trial2.incomplete.mkv).
+(their clips then carry the status in the name, e.g. trial2.incomplete.mkv). OUTDIR must be new
+or hold no clips, and not lie inside SESSION; each clip appears under its names only when
+complete, so an interrupted export leaves only complete clips.
 """
 
 FOURCC = "FFV1"  # lossless, and OpenCV (its bundled FFmpeg) writes and reads it back exactly
@@ -61,27 +62,16 @@ def export_trial(trial: TrialRecording, outdir: Path, session_start_s: float) ->
     """
     if trial.n_frames < 2:
         raise InputError(f"{trial.folder}: {trial.name} has {trial.n_frames} usable frames")
-    height, width = trial.shape
     fps = float(1.0 / np.median(np.diff(trial.t_s)))
     video = outdir / f"{_stem(trial)}{SUFFIX}"
-    writer = cv2.VideoWriter(
-        str(video), cv2.VideoWriter.fourcc(*FOURCC), fps, (width, height), isColor=False
+    offset = trial.start_host_s - session_start_s
+    columns = zip(trial.t_s, trial.angle_deg, trial.target_deg, strict=True)
+    rows = (
+        [i, f"{float(t) + offset:.6f}", f"{a:.4f}", f"{g:.4f}", f"{t:.6f}"]
+        for i, (t, a, g) in enumerate(columns)
     )
-    if not writer.isOpened():
-        raise InputError(f"{video}: OpenCV cannot write {FOURCC} video here")
-    try:
-        for image in trial.frames():
-            writer.write(image)
-    finally:
-        writer.release()
-    with video.with_suffix(".csv").open("w", newline="") as handle:
-        out = csv.writer(handle)
-        out.writerow(["frame", "time_s", "angle_deg", "target_deg", "trial_time_s"])
-        offset = trial.start_host_s - session_start_s
-        t_s, angle, target = trial.t_s.tolist(), trial.angle_deg.tolist(), trial.target_deg.tolist()
-        columns = zip(t_s, angle, target, strict=True)
-        for i, (t, a, g) in enumerate(columns):
-            out.writerow([i, f"{t + offset:.6f}", f"{a:.4f}", f"{g:.4f}", f"{t:.6f}"])
+    header = ("frame", "time_s", "angle_deg", "target_deg", "trial_time_s")
+    write_clip(video, FOURCC, fps, trial.frames(), header, rows)
     return video
 
 
@@ -94,11 +84,19 @@ def run(args: argparse.Namespace) -> int:
             + (" (use --all for the others)" if session.trials else "")
         )
     check_output_folder(args.outdir, "OUTDIR")
+    outdir, folder = args.outdir.resolve(), args.session.resolve()
+    if outdir == folder or folder in outdir.parents:
+        raise InputError(f"OUTDIR {args.outdir}: is inside the session {args.session}")
+    check_no_clips(args.outdir, SUFFIX)
+    for trial in trials:  # before any is written: a trial that cannot be leaves no others
+        if trial.n_frames < 2:
+            raise InputError(f"{trial.folder}: {trial.name} has {trial.n_frames} usable frames")
     args.outdir.mkdir(parents=True, exist_ok=True)
     session_start_s = min(t.start_host_s for t in session.trials)
-    for trial in trials:
-        video = export_trial(trial, args.outdir, session_start_s)
-        print(f"wrote {video} and {video.with_suffix('.csv').name} ({trial.n_frames} frames)")
+    with writing(args.outdir, "OUTDIR"):
+        for trial in trials:
+            video = export_trial(trial, args.outdir, session_start_s)
+            print(f"wrote {video} and {video.with_suffix('.csv').name} ({trial.n_frames} frames)")
     if not session.complete:
         print(f"note: {args.session} is an incomplete session (interrupted or crashed)")
     return 0

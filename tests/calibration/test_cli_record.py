@@ -135,6 +135,13 @@ def test_record_export_evaluate_round_trip(
     assert sorted(p.name for p in clips.iterdir()) == [
         "trial1.csv", "trial1.mkv", "trial2.csv", "trial2.mkv",
     ]  # fmt: skip
+    # Exported again into the same folder, or into the session itself: refused, nothing changed.
+    before = {p.name: p.read_bytes() for p in clips.iterdir()}
+    assert "holds clip files" in _error(capsys, ["export", str(session_dir), str(clips)])
+    assert {p.name: p.read_bytes() for p in clips.iterdir()} == before
+    inside = session_dir / "clips"
+    assert "inside the session" in _error(capsys, ["export", str(session_dir), str(inside)])
+    assert not inside.exists()
     videos = [str(clips / "trial1.mkv"), str(clips / "trial2.mkv")]
     code = main(
         ["evaluate", *videos, "--calibrate", "1", "--max-points", "150", "--json", str(result)]
