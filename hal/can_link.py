@@ -120,7 +120,9 @@ class CanConfig:
                 can_filters=[{"can_id": wire.heartbeat_id(self.exo_node_id), "can_mask": 0x7FF}],
                 **self.extra,
             )
-        except (can.CanError, OSError, ImportError, ValueError) as e:
+        # Any exception: python-can's back ends are third-party drivers, and one whose native
+        # library is missing fails with whatever it fails with (kvaser: a NameError).
+        except Exception as e:
             raise CanInterfaceError(
                 f"cannot open CAN interface {self.interface}:{self.channel} ({e}); "
                 "check the interface name, that the channel exists and is up"

@@ -21,6 +21,11 @@ from hal.types import GreyImage
 from hal.video import opencv_name
 
 
+def clip_inputs(video: Path) -> list[Path]:
+    """The files a clip is read from: the video, its CSV and its frame times (if present)."""
+    return [video, video.with_suffix(".csv"), video.with_suffix(".frames.csv")]
+
+
 def check_no_clips(outdir: Path, video_suffix: str) -> None:
     """Refuse an OUTDIR that holds clips (or a killed run's hidden temporaries) already."""
     if not outdir.is_dir():

@@ -65,6 +65,25 @@ def check_apart(outputs: Mapping[str, Path | None], inputs: Sequence[Path]) -> N
         taken[where] = what
 
 
+def check_not_inside(path: Path | None, what: str, folder: Path, folder_what: str) -> None:
+    """`path` does not lie in `folder` (a session, the model store): it would corrupt it."""
+    if path is None:
+        return
+    inside, where = path.resolve(), folder.resolve()
+    if inside == where or where in inside.parents:
+        raise InputError(f"{what} {path}: is inside {folder_what} {folder}")
+
+
+def check_each_once(paths: Sequence[Path], what: str) -> None:
+    """Each input once: the same clip or session twice would test a model on its calibration."""
+    seen: dict[Path, Path] = {}
+    for path in paths:
+        where = path.resolve()
+        if where in seen:
+            raise InputError(f"{what} {path}: the same as {seen[where]}, given twice")
+        seen[where] = path
+
+
 @contextmanager
 def writing(path: Path, what: str) -> Iterator[None]:
     """A write of `path` that fails (disk full, a file size limit) ends in one line."""

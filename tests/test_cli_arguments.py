@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from sonojoint.cli import main
@@ -106,3 +108,31 @@ def test_an_unknown_option_names_its_command_in_one_line(
         f"sonojoint {command}: error: unrecognized arguments: --bogus "
         f"(see sonojoint {command} --help)\n"
     )
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["record", "out", "--sim", "--speed", "inf"], "--speed: must be > 0 and finite"),
+        (["record", "out", "--sim", "--rest", "nan"], "must be >= 0 and finite, got 'nan'"),
+        (["probe-check", "--sim", "--timeout", "inf"], "--timeout: must be > 0 and finite"),
+        (["probe-check", "--sim", "--sim-fault", "bogus"], "invalid choice: 'bogus'"),
+    ],
+)
+def test_values_the_devices_cannot_take_are_usage_errors(
+    argv: list[str], says: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and says in err, err
+
+
+def test_a_simulated_probe_too_large_for_the_driver_is_refused_up_front(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "s"
+    assert main(["record", str(out), "--sim", "--size", "1024"]) == 2
+    assert "--size must be 32..800 px, got 1024" in capsys.readouterr().err
+    assert not out.exists()

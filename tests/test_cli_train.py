@@ -169,3 +169,45 @@ def test_train_saves_a_model_on_the_common_scale_unless_told_otherwise(
         json.loads((tmp_path / "m.json").read_text()) if (tmp_path / "m.json").exists() else None
     )
     assert report is None or report["lambda"] == model.ridge.lam
+
+
+def test_train_and_run_never_write_over_their_inputs_or_the_store(
+    trained: tuple[Path, str, str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A --json or --out inside a session or the store, or onto the model, would destroy it."""
+    store = trained[0]
+    session = write_session(tmp_path / "s", [trial(0), trial(1)], settings=PROBE)
+    before = (session / "session.json").read_bytes()
+    for argv, says in (
+        (["--json", str(session / "session.json")], "is inside the session"),
+        (
+            ["--json", str(store / "models" / "x.json"), "--store", str(store)],
+            "inside the model store",
+        ),
+        (
+            ["--out", str(tmp_path / "m.npz"), "--json", str(tmp_path / "m.npz")],
+            "would overwrite --out",
+        ),
+    ):
+        assert main(["train", str(session), *FAST, *argv]) == 2
+        assert says in capsys.readouterr().err
+    assert (session / "session.json").read_bytes() == before
+    assert main(["train", str(session), str(tmp_path / "s" / ".." / "s"), *FAST]) == 2
+    assert "given twice" in capsys.readouterr().err
+    model = next((store / "models").rglob("*.sjmodel"))
+    kept = model.read_bytes()
+    can = f"virtual:over-{os.getpid()}"
+    run = ["run", "--model", str(model), "--source", "sim", "--seconds", "1", "--can", can]
+    assert main([*run, "--json", str(model)]) == 2
+    assert "would overwrite the input" in capsys.readouterr().err
+    assert model.read_bytes() == kept
+    assert main(["run", "--model", "", "--store", str(store)]) == 2
+    assert "an empty model reference" in capsys.readouterr().err
+
+
+def test_models_refuses_a_store_that_is_a_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "store").write_text("not a store\n")
+    assert main(["models", "--store", str(tmp_path / "store")]) == 2
+    assert "is not a folder" in capsys.readouterr().err

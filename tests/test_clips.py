@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from hal.errors import InputError
-from hal.video import Roi, opencv_name, open_clip
+from hal.video import Roi, open_clip, opencv_name
 
 from .synthetic import moving_clip, texture, write_clip
 

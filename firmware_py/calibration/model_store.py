@@ -326,6 +326,8 @@ class ModelStore:
         """The file a reference names: a path, an id (or a unique start of one), or
         `PARTICIPANT/latest`."""
         text = str(ref)
+        if not text.strip():  # the empty start of an id would match every model
+            raise ModelStoreError("an empty model reference: give a file, an id or P/latest")
         as_path = Path(text).expanduser()
         if as_path.is_file():
             return as_path

@@ -492,7 +492,10 @@ def open_session(path: Path | str) -> SessionData:
     # A folder without trial.json is a trial that crashed as it began: it holds nothing.
     folders = sorted(root.glob("trial-[0-9][0-9][0-9]"))
     trials = [_read_trial(f) for f in folders if (f / "trial.json").is_file()]
-    return SessionData(root, dict(doc.get("metadata") or {}), complete, trials)
+    metadata = doc.get("metadata") or {}
+    if not isinstance(metadata, dict):
+        raise SessionFileError(f"{root / 'session.json'}: metadata is not a JSON object")
+    return SessionData(root, metadata, complete, trials)
 
 
 def _read_trial(folder: Path) -> TrialRecording:
@@ -512,7 +515,9 @@ def _read_trial(folder: Path) -> TrialRecording:
         status = "incomplete"  # never ended: the recording process died mid-trial
     frames = _complete_rows(folder / "frames.csv", FRAMES_HEADER, 4)
     if h * w:
-        stored = (folder / "frames.bin").stat().st_size // (h * w)
+        # A missing frames.bin holds no frame: like a trial cut short before its first chunk.
+        pixels = folder / "frames.bin"
+        stored = pixels.stat().st_size // (h * w) if pixels.is_file() else 0
         frames = frames[:stored]
     else:
         frames = []

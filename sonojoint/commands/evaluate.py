@@ -20,7 +20,8 @@ from hal.errors import InputError
 from hal.video import open_clip
 
 from ..arguments import parse_lambda, parse_roi, positive_float, positive_int
-from ..outputs import check_apart, check_output_file, check_output_folder, writing
+from ..clip_files import clip_inputs
+from ..outputs import check_apart, check_each_once, check_output_file, check_output_folder, writing
 from ..progress import ProgressBar
 from ..report import result_table, write_figures, write_json
 
@@ -171,7 +172,7 @@ def run(args: argparse.Namespace) -> int:
             f"--max-points {args.max_points}: a calibration needs at least "
             f"{TrackerConfig.min_points} points"
         )
-    check_clips_apart(args.clips)
+    check_each_once(args.clips, "clip")
     for option, path in (("--json", args.json), ("--save-model", args.save_model)):
         if path is not None:
             check_output_file(path, option)
@@ -179,7 +180,7 @@ def run(args: argparse.Namespace) -> int:
         check_output_folder(args.report, "--report")
     check_apart(
         {"--json": args.json, "--save-model": args.save_model},
-        [file for clip in args.clips for file in clip_files(clip)],
+        [file for clip in args.clips for file in clip_inputs(clip)],
     )
     clips = [open_clip(path, args.roi) for path in args.clips]
     if args.calibrate is not None:  # one stream, one tracker: one image size
@@ -253,21 +254,6 @@ def warn_untracked(result: ProtocolResult) -> None:
                 "lost, or frames unlike the calibration's): its RMSE says little",
                 file=sys.stderr,
             )
-
-
-def check_clips_apart(paths: list[Path]) -> None:
-    """Each clip once: the same file twice would test a model on its own calibration."""
-    seen: dict[Path, Path] = {}
-    for path in paths:
-        where = path.resolve()
-        if where in seen:
-            raise InputError(f"{path}: the same clip as {seen[where]}, given twice")
-        seen[where] = path
-
-
-def clip_files(video: Path) -> list[Path]:
-    """The files a clip is read from: the video, its CSV and its frame times (if present)."""
-    return [video, video.with_suffix(".csv"), video.with_suffix(".frames.csv")]
 
 
 def _size(frame_size: tuple[int, int]) -> str:

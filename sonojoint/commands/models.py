@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from firmware_py.calibration.model_store import ModelEntry, ModelStore, default_store_root
+from hal.errors import InputError
 
 from ..report import plain_json
 
@@ -73,6 +74,9 @@ def table(entries: list[ModelEntry]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     store = ModelStore(args.store or default_store_root())
+    for folder in (store.root, store.models_dir):
+        if folder.exists() and not folder.is_dir():
+            raise InputError(f"--store {store.root}: {folder} is not a folder")
     entries = store.list(args.participant)
     if args.json:
         doc = {"store": str(store.root), "models": [e.as_dict() for e in entries]}

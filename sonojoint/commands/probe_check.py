@@ -17,6 +17,7 @@ import numpy as np
 from hal import usb_wire
 from hal.clock import ClockAligner
 from hal.telemed import TelemedConfig, TelemedProbe
+from sim_devices.usb_probe import FAULTS  # the fault names alone: the simulation loads lazily
 
 from ..arguments import add_usb_id_arguments, positive_float
 
@@ -32,8 +33,8 @@ def add_parser(subparsers: Any) -> None:
     parser.add_argument("--timeout", type=positive_float, default=2.0, help="give up after (2 s)")
     add_usb_id_arguments(parser)
     parser.add_argument("--sim-fault", action="append", default=[], metavar="NAME",
-                        help="with --sim: inject a fault (unplug, stall, truncate, corrupt, "
-                        "duplicate, drop, no_frames)")  # fmt: skip
+                        choices=sorted(FAULTS), help="with --sim: inject a fault, once per "
+                        f"--sim-fault ({', '.join(sorted(FAULTS))})")  # fmt: skip
     parser.set_defaults(run=run)
 
 

@@ -28,8 +28,12 @@ from hal.calibration import GoniometerCalibration
 from hal.device import AngleSource, ClockNs, ProbeSource
 from hal.errors import DeviceError, InputError
 
-from ..arguments import add_usb_id_arguments, positive_float
+from ..arguments import add_usb_id_arguments, non_negative_float, positive_float
 from ..progress import StatusLine
+
+# The simulated probe's frames (1.5 times as wide as high) must fit the driver's 1 MiB transfer
+# (hal/telemed.py `max_frame_bytes`): 1024 px high overflowed it ("[Errno 75] Overflow").
+SIM_MIN_PX, SIM_MAX_PX = 32, 800
 
 HELP = """\
 Guides a participant through N trials of the paper's target (a sine about 0 deg, period
@@ -67,17 +71,24 @@ def add_parser(subparsers: Any) -> None:
     )
     # Both spellings, so that a `sonojoint calibrate` command line works here too.
     p.add_argument(
-        "--rest-s", "--rest", type=float, default=10.0, help="rest between trials (default 10)"
+        "--rest-s",
+        "--rest",
+        type=non_negative_float,
+        default=10.0,
+        help="rest between trials (default 10)",
     )
     p.add_argument(
         "--countdown-s",
         "--countdown",
-        type=float,
+        type=non_negative_float,
         default=3.0,
         help="before each trial (default 3)",
     )
     p.add_argument(
-        "--speed", type=float, metavar="X", help="with --sim: run X times faster than real time"
+        "--speed",
+        type=positive_float,
+        metavar="X",
+        help="with --sim: run X times faster than real time",
     )
     p.add_argument(
         "--participant", default="anonymous", metavar="ID", help="participant id (metadata)"
@@ -85,7 +96,12 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument(
         "--seed", type=int, default=0, metavar="S", help="target amplitudes (and sim) seed"
     )
-    p.add_argument("--size", type=int, default=256, help="with --sim: frame height in px (256)")
+    p.add_argument(
+        "--size",
+        type=int,
+        default=256,
+        help=f"with --sim: frame height in px, {SIM_MIN_PX}..{SIM_MAX_PX} (256)",
+    )
     add_usb_id_arguments(p)
     p.add_argument("--port", help="goniometer adapter serial port (e.g. /dev/ttyUSB0)")
     p.add_argument("--baud", type=int, default=460800, help="goniometer baud rate (460800)")
@@ -126,8 +142,8 @@ def _open_devices(args: argparse.Namespace, stack: ExitStack) -> _Devices:
     if args.sim:
         from ..sim_recording import sim_rig
 
-        if args.size < 32:
-            raise InputError("--size must be at least 32 px")
+        if not SIM_MIN_PX <= args.size <= SIM_MAX_PX:
+            raise InputError(f"--size must be {SIM_MIN_PX}..{SIM_MAX_PX} px, got {args.size}")
         speed = 1.0 if args.speed is None else args.speed
         rig = stack.enter_context(sim_rig(seed=args.seed, speed=speed, height_px=args.size))
         sim = {"simulated": {"seed": args.seed, "speed": speed, "height_px": args.size}}
@@ -207,8 +223,6 @@ def _drive(
 
 def run(args: argparse.Namespace) -> int:
     plan = _plan(args)
-    if args.speed is not None and not args.speed > 0:
-        raise InputError("--speed must be > 0")
     status = StatusLine()
     with ExitStack() as stack:
         devices = _open_devices(args, stack)

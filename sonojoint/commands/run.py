@@ -40,7 +40,8 @@ from ..arguments import (
     positive_float,
     positive_int,
 )
-from ..outputs import check_output_file, writing
+from ..clip_files import clip_inputs
+from ..outputs import check_apart, check_not_inside, check_output_file, writing
 
 if TYPE_CHECKING:
     from sim_devices.participant import ParticipantConfig
@@ -212,7 +213,15 @@ def run(args: argparse.Namespace) -> int:
     if args.json is not None:
         check_output_file(args.json, "--json")
     # A path or a store id; the checksum and format version are verified on load.
-    model = ModelStore(getattr(args, "store", None)).load(args.model)
+    store = ModelStore(getattr(args, "store", None))
+    model_path = store.resolve(args.model)
+    model = store.load(model_path)
+    if args.json is not None:
+        inputs = [model_path]
+        if args.source.startswith("video:"):
+            inputs += clip_inputs(Path(args.source.removeprefix("video:")))
+        check_apart({"--json": args.json}, inputs)
+        check_not_inside(args.json, "--json", store.models_dir, "the model store")
     estimator = model.to_estimator()
     frame_shape = model.keyframes.images[0].shape
     args.model_mm_per_px = (model.metadata.get("geometry") or {}).get("mm_per_px_x")

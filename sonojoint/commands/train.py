@@ -26,7 +26,14 @@ from hal.atomic_file import write_text_atomically
 from hal.errors import InputError
 
 from ..arguments import parse_lambda, positive_int
-from ..outputs import check_output_file, check_output_folder, writing
+from ..outputs import (
+    check_apart,
+    check_each_once,
+    check_not_inside,
+    check_output_file,
+    check_output_folder,
+    writing,
+)
 from ..progress import ProgressBar
 from ..report import plain_json, result_table
 from .evaluate import add_feature_arguments, estimator_config, feature_options
@@ -137,6 +144,14 @@ def run(args: argparse.Namespace) -> int:
             check_output_file(path, option)
     if args.out is None:
         check_output_folder(args.store or default_store_root(), "the model store")
+    check_each_once(args.sessions, "SESSION")
+    check_apart({"--out": args.out, "--json": args.json}, [])
+    store_dir = ModelStore(args.store or default_store_root()).models_dir
+    for option, path in (("--out", args.out), ("--json", args.json)):
+        for session in args.sessions:
+            check_not_inside(path, option, session, "the session")
+        if option == "--json":  # a model file belongs there; anything else reads as a broken one
+            check_not_inside(path, option, store_dir, "the model store")
     sessions = [open_session(path) for path in args.sessions]
     trials, skipped = usable_trials(sessions)
     metadata = model_metadata(sessions, trials)

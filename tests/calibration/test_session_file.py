@@ -158,3 +158,20 @@ def test_reading_bad_folders_fails_with_a_reason(tmp_path: Path) -> None:
     (root / "session.json").write_text(json.dumps(doc))
     with pytest.raises(SessionFileError, match="update sonojoint"):
         open_session(root)
+
+
+def test_damaged_metadata_or_pixels_are_a_reason_or_an_empty_trial(tmp_path: Path) -> None:
+    root = tmp_path / "s"
+    with SessionWriter(root, metadata()) as writer:
+        writer.begin_trial(0, target(), start_host_ns=OFFSET_NS)
+        write(writer, 1.0)
+        writer.end_trial("complete")
+    (trial_folder,) = root.glob("trial-*")
+    (trial_folder / "frames.bin").unlink()  # its pixels lost: the trial holds no frame
+    (trial,) = open_session(root).trials
+    assert trial.n_frames == 0 and list(trial.frames()) == []
+    doc = json.loads((root / "session.json").read_text())
+    doc["metadata"] = "x"
+    (root / "session.json").write_text(json.dumps(doc))
+    with pytest.raises(SessionFileError, match="metadata is not a JSON object"):
+        open_session(root)

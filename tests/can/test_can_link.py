@@ -45,6 +45,9 @@ def test_unopenable_interface_is_a_typed_error() -> None:
     # no vcan here (and no such channel anywhere): python-can fails, the link says so in one line
     with pytest.raises(CanInterfaceError, match="nonexistent-can9"):
         CanConfig(interface="socketcan", channel="nonexistent-can9").open_bus()
+    # A back end whose native library is missing fails however it fails (kvaser: a NameError).
+    with pytest.raises(CanInterfaceError, match="kvaser:0"):
+        CanConfig.from_spec("kvaser:0").open_bus()
 
 
 def test_angle_frames_from_a_configured_virtual_bus() -> None:
