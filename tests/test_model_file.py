@@ -129,6 +129,10 @@ def test_newer_version_is_refused(
     _rewrite(path, {"header": np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)})
     with pytest.raises(ModelFileError, match="newer"):
         load_model(path)
+    header["version"] = str(VERSION)  # not "newer than this sonojoint reads (7)": not a number
+    _rewrite(path, {"header": np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)})
+    with pytest.raises(ModelFileError, match=f"version '{VERSION}' is not a whole number"):
+        load_model(path)
 
 
 def test_not_a_model_and_missing_file(tmp_path: Path) -> None:

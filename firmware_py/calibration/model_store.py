@@ -224,6 +224,14 @@ def _entry(path: Path) -> ModelEntry:
     )
 
 
+def check_participant_id(participant: str, what: str = "participant id") -> None:
+    """The store's rule for a participant id, which names its folder of models."""
+    if not _PARTICIPANT.fullmatch(participant):
+        raise ModelStoreError(
+            f"{what} {participant!r}: use 1-64 letters, digits, '.', '_' or '-' (it names a folder)"
+        )
+
+
 def with_store_metadata(
     model: SavedModel, metadata: Mapping[str, Any], now: datetime | None = None
 ) -> SavedModel:
@@ -232,12 +240,7 @@ def with_store_metadata(
     What `ModelStore.save` writes, and what a model file written elsewhere should carry so
     that it can be checked against the live probe the same way.
     """
-    participant = str(metadata.get("participant_id", ""))
-    if not _PARTICIPANT.fullmatch(participant):
-        raise ModelStoreError(
-            f"participant id {participant!r}: use 1-64 letters, digits, '.', '_' or '-' "
-            "(it names a folder)"
-        )
+    check_participant_id(str(metadata.get("participant_id", "")))
     geometry = dict(metadata.get("geometry") or {})
     missing = [k for k in GEOMETRY_KEYS if k not in geometry]
     if missing or "probe" not in metadata:

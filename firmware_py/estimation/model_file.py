@@ -191,7 +191,9 @@ def _decode_header(source: Path, raw: np.ndarray) -> dict[str, Any]:
     if not isinstance(header, dict) or header.get("format") != FORMAT:
         raise ModelFileError(f"{source}: not a sonojoint model file")
     version = header.get("version")
-    if not isinstance(version, int) or version > VERSION:
+    if not isinstance(version, int):
+        raise ModelFileError(f"{source}: model format version {version!r} is not a whole number")
+    if version > VERSION:
         raise ModelFileError(
             f"{source}: model format version {version} is newer than this sonojoint reads "
             f"({VERSION}); upgrade sonojoint"

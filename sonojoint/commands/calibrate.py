@@ -125,12 +125,9 @@ def options_from(args: argparse.Namespace) -> Any:
         )
     # The store's own rule (the id names the session and model folders): refused now, not
     # after the recording.
-    from firmware_py.calibration.model_store import _PARTICIPANT
+    from firmware_py.calibration.model_store import check_participant_id
 
-    if not _PARTICIPANT.fullmatch(args.participant):
-        raise InputError(
-            f"--participant {args.participant!r}: use 1-64 letters, digits, '.', '_' or '-'"
-        )
+    check_participant_id(args.participant, "--participant")
     if args.trials < 1:
         raise InputError(f"--trials must be >= 1, got {args.trials}")
     if args.cycles < 4:

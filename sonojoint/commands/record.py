@@ -18,6 +18,7 @@ from types import FrameType
 from typing import Any
 
 from firmware_py.calibration.guided import GuidedPlan, GuidedProtocol, Listener
+from firmware_py.calibration.model_store import check_participant_id
 from firmware_py.calibration.recorder import Recorder
 from firmware_py.calibration.session_file import (
     SessionWriter,
@@ -222,6 +223,8 @@ def _drive(
 
 
 def run(args: argparse.Namespace) -> int:
+    # The id names the model store's folder: refused now, not after the recording (train).
+    check_participant_id(args.participant, "--participant")
     plan = _plan(args)
     status = StatusLine()
     with ExitStack() as stack:

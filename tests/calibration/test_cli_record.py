@@ -178,6 +178,8 @@ def test_bad_input_ends_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert "--sim" in _error(capsys, ["record", out, "--speed", "10"])
     assert "--vid" in _error(capsys, ["record", out])
     assert "cycles" in _error(capsys, ["record", out, "--sim", "--cycles", "0"])
+    # The id names the store's folder: refused before recording, not by train afterwards.
+    assert "use 1-64 letters" in _error(capsys, ["record", out, "--sim", "--participant", "../x"])
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "keep").write_text("x")
     line = _error(capsys, ["record", str(tmp_path / "full"), "--sim", "--size", "48"])
