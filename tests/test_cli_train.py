@@ -144,6 +144,7 @@ def test_run_streams_with_a_stored_model_that_matches(
     assert main(argv) == 0, capsys.readouterr().err
     out = capsys.readouterr().out
     assert "final state STOPPED" in out and "0 E2E failures" in out
+    assert f"model {model_id}: {store / 'models' / 'p01' / model_id}.sjmodel" in out  # which file
 
 
 def test_train_saves_a_model_on_the_common_scale_unless_told_otherwise(

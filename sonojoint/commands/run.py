@@ -216,6 +216,8 @@ def run(args: argparse.Namespace) -> int:
     store = ModelStore(getattr(args, "store", None))
     model_path = store.resolve(args.model)
     model = store.load(model_path)
+    if Path(str(args.model)).expanduser() != model_path:  # an id or P/latest: say which file
+        print(f"model {args.model}: {model_path}")
     if args.json is not None:
         inputs = [model_path]
         if args.source.startswith("video:"):
@@ -248,7 +250,8 @@ def run(args: argparse.Namespace) -> int:
         check_live(model, live, f"model {args.model}")
         with _stop_on_signals(loop):
             loop.run(first)
-    summary: dict[str, Any] = {"model": str(args.model), "source": args.source, "can": args.can}
+    summary: dict[str, Any] = {"model": str(args.model), "model_file": str(model_path)}
+    summary.update(source=args.source, can=args.can)
     summary.update(loop.summary())
     if exo is not None:
         summary["exoskeleton"] = exo.summary()
