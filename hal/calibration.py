@@ -37,7 +37,10 @@ class GoniometerCalibration:
 
     def matrix(self) -> npt.NDArray[np.float64]:
         """The 2x2 matrix M with angle = M @ (raw - zero)."""
-        return np.asarray(self.crosstalk, dtype=float) @ np.diag(self.gain_deg_per_count)
+        crosstalk = np.asarray(self.crosstalk, dtype=np.float64)
+        gains = np.diag(np.asarray(self.gain_deg_per_count, dtype=np.float64))
+        product: npt.NDArray[np.float64] = crosstalk @ gains
+        return product
 
     def apply(self, ch0: int, ch1: int) -> tuple[float, float]:
         # Written out by hand: this runs 1000 times a second, numpy would cost more than it saves.
