@@ -78,6 +78,12 @@ class ErrorCode(IntEnum):
     IMAGE_BLANK_OR_FROZEN = 0xFF03
     ANGLE_OUT_OF_RANGE = 0xFF04
     REGISTRATION_FAILED = 0xFF05
+    IMAGE_TOO_OLD = 0xFF06  # the loop fell behind: frames older than the age bound
+    LOW_QUALITY = 0xFF07  # the frame's quality too low to trust (shadow, lost contact)
+    IMAGE_UNEXPECTED = 0xFF08  # not the tissue calibrated on: mirrored, replayed, foreign
+    ANGLE_IMPLAUSIBLE = 0xFF09  # an angle step or point motion no wrist makes in one frame
+    GEOMETRY_CHANGED = 0xFF0A  # the image size changed mid-stream: the model no longer fits
+    NOT_REVERIFIED = 0xFF0B  # after an interruption, the points could not be verified again
 
 
 class ErrorRegister(IntFlag):

@@ -32,7 +32,9 @@ class HealthCounters:
     `duplicates` repeats that were discarded; `crc_errors` frames rejected by their checksum;
     `resyncs` times the decoder threw bytes away to find the next frame (`bytes_discarded` how
     many); `truncated` frames shorter than their header said; `timeouts` reads that gave up;
-    `stalls` endpoint halts cleared; `reconnects` times the device was found again after going away.
+    `stalls` endpoint halts cleared; `reconnects` times the device was found again after going away;
+    `skipped` samples received but passed over because a newer one was already waiting (the
+    reader was late: it gets the newest, never a backlog).
     """
 
     samples: int = 0
@@ -45,6 +47,7 @@ class HealthCounters:
     timeouts: int = 0
     stalls: int = 0
     reconnects: int = 0
+    skipped: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)

@@ -185,6 +185,10 @@ class TelemedProbe(ProbeSource):
                 self._reconnect(deadline)
                 continue
             self._transfer(max(1, min(self.config.transfer_timeout_ms, int(remaining * 1000))))
+        # The newest frame: older ones waiting behind it are stale for a reader that came late.
+        while len(self._queue) > 1:
+            self._queue.popleft()
+            self.health.skipped += 1
         return self._queue.popleft()
 
     def _raise_timeout(self, timeout_s: float) -> None:

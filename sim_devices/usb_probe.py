@@ -337,6 +337,11 @@ class SimProbeBackend(usb.backend.IBackend):  # type: ignore[misc]  # pyusb has 
             self.seq = (self.seq + lost) & 0xFFFFFFFF
             self.overwritten += lost
 
+    def imaged_at_s(self, device_time_s: float) -> float:
+        """Real time: when (`time.monotonic`, s) the frame stamped `device_time_s` was imaged.
+        The truth against which a test measures the age the host estimates."""
+        return self._epoch + device_time_s / self.config.speed
+
     def _true_now(self) -> float:
         """Real time: true seconds since power-up, `speed` times the wall clock's."""
         return (time.monotonic() - self._epoch) * self.config.speed

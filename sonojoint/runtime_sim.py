@@ -13,6 +13,7 @@ angle.
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -36,27 +37,44 @@ Truth = Callable[[Frame], float]
 
 
 class ImageFaults:
-    """Between the phantom and the simulated bridge: frames can be made blank, frozen or shadowed.
+    """Between the phantom and the simulated bridge: frames can be made wrong in several ways.
 
     `mode` None passes the phantom through; "blank" sends a black image with a little noise
     (probe lifted: no echo); "frozen" repeats the last image byte for byte (a hung bridge);
     "shadow" keeps the top `SHADOW_KEEP` of the rows and blanks the rest (gel gone from under
-    most of the probe face): the image is not blank, but most tracked points lose their texture.
+    most of the probe face): the image is not blank, but most tracked points lose their texture;
+    "mirrored" flips the image left-right (a probe turned round, a wrong scan direction);
+    "replay" sends again, byte for byte, the image it sent `REPLAY_LATE_S` earlier (a bridge
+    replaying its buffer with fresh time stamps): real tissue, the wrong moment. For that it
+    keeps references to the images of the last `REPLAY_LATE_S` (about 25 MB at 512x512).
     """
 
     SHADOW_KEEP = 0.2
+    REPLAY_LATE_S = 1.5
+    MODES = ("blank", "frozen", "shadow", "mirrored", "replay")
 
     def __init__(self, image_at: Callable[[float], GreyImage]) -> None:
         self.image_at = image_at
         self.mode: str | None = None
         self._last: GreyImage | None = None
         self._rng = np.random.default_rng(0)
+        self._sent: deque[tuple[float, GreyImage]] = deque()  # the last REPLAY_LATE_S of images
 
     def __call__(self, t_s: float) -> GreyImage:
         if self.mode == "frozen" and self._last is not None:
             return self._last
+        if self.mode not in (None, *self.MODES):
+            raise ValueError(f"unknown image fault {self.mode!r} (known: {', '.join(self.MODES)})")
         image = self.image_at(t_s)
-        if self.mode == "blank":
+        # The bridge keeps imaging while it replays: its buffer runs on.
+        self._sent.append((t_s, image))
+        while len(self._sent) > 1 and self._sent[1][0] <= t_s - self.REPLAY_LATE_S:
+            self._sent.popleft()
+        if self.mode == "replay":
+            return self._sent[0][1]
+        if self.mode == "mirrored":
+            image = np.ascontiguousarray(image[:, ::-1])
+        elif self.mode == "blank":
             image = self._no_echo(image.shape)
         elif self.mode == "shadow":
             image = image.copy()

@@ -83,3 +83,52 @@ class LatencyHistogram:
         if index >= self.n_bins:
             return self.max_ms
         return min((index + 1) * self.bin_ms, self.max_ms)
+
+
+class ImageClock:
+    """Each frame's age: host time now minus the host time at which the probe imaged it.
+
+    The probe stamps frames on its own clock; the host clock differs by an unknown offset and a
+    drift of tens of ppm. A frame can never arrive before it was imaged, so the smallest
+    `host receipt - device time` seen is the offset plus the shortest transport delay (the
+    lower envelope, as in `hal.clock.ClockAligner`). The estimate is that minimum, allowed to
+    rise by at most `creep_ppm` of the elapsed device time so that it follows a device clock
+    slower than the host, and never faster: a backlog (a late loop, a bridge that queues) makes
+    `receipt - device` grow at 1 s per s, far faster than any quartz, so it shows up as age
+    instead of being absorbed into the offset. The smallest transport delay stays invisible:
+    ages are low by that (about 2 ms for a frame over USB 2.0).
+
+    A device clock that goes back, or leaps more than `max_leap_s` ahead of the host, restarts
+    the estimate from that frame (a bridge that rebooted, a replay that jumped): its age is
+    then taken as its transport delay alone.
+    """
+
+    def __init__(self, creep_ppm: float = 200.0, max_leap_s: float = 5.0) -> None:
+        self.creep = creep_ppm * 1e-6
+        self.max_leap_s = max_leap_s
+        self._offset_ns: float | None = None  # host ns minus device ns, lower envelope
+        self._last_device_s = 0.0
+        self.restarts = 0
+
+    def observe(self, device_time_s: float, host_time_ns: int) -> None:
+        """One frame's device time and host receipt time."""
+        delay_ns = host_time_ns - device_time_s * 1e9
+        if self._offset_ns is not None:
+            step_s = device_time_s - self._last_device_s
+            leap_s = (self._offset_ns - delay_ns) * 1e-9  # how far the device ran ahead
+            if step_s < 0 or leap_s > self.max_leap_s:
+                self._offset_ns = None
+                self.restarts += 1
+        if self._offset_ns is None:
+            self._offset_ns = delay_ns
+        else:
+            elapsed_ns = max(device_time_s - self._last_device_s, 0.0) * 1e9
+            allowed = self._offset_ns + self.creep * elapsed_ns
+            self._offset_ns = min(allowed, delay_ns)
+        self._last_device_s = device_time_s
+
+    def age_s(self, device_time_s: float, now_ns: int) -> float:
+        """How long ago (s, host clock) the frame stamped `device_time_s` was imaged."""
+        if self._offset_ns is None:
+            return 0.0
+        return (now_ns - (device_time_s * 1e9 + self._offset_ns)) * 1e-9

@@ -38,11 +38,12 @@ from hal import can_wire as wire
 from hal.can_link import CanLink, CanSendError, LinkStatus
 from hal.device import ClockNs
 from hal.errors import DeviceDisconnectedError, DeviceError
-from hal.types import Frame
+from hal.types import Frame, GreyImage
 from hal.video_source import EndOfStreamError
 
-from .health import ImageCheck, ImageCheckConfig, LatencyHistogram
-from .registration import Registration, RegistrationConfig, register
+from .health import ImageCheck, ImageCheckConfig, ImageClock, LatencyHistogram
+from .plausibility import ImageContent, PlausibilityConfig
+from .registration import Registration, RegistrationConfig, reacquire_verified, register
 from .state import Health, StateConfig, StateMachine, Transition
 from .watchdog import Watchdog
 
@@ -64,6 +65,12 @@ class LoopConfig:
     time_base: TimeBase = "wall"
     max_seconds: float | None = None  # stop after this much time (on the time base)
     max_frames: int | None = None
+    # No frame older than this many periods (from imaging to its angle's CAN send, on the
+    # host clock) is sent Valid, on the wall time base; frames older than it are skipped while
+    # a newer one waits. Behind (a late frame, or frames skipped to reach it) for
+    # `late_window` frames in a row: DEGRADED (IMAGE_TOO_OLD).
+    max_age_periods: float = 2.0
+    late_window: int = 6
     min_healthy_share: float = 0.5  # of the model's kept points
     min_healthy_points: int = 20
     angle_limit_deg: float = 100.0  # beyond the physiological range: out of range
@@ -72,6 +79,19 @@ class LoopConfig:
     image: ImageCheckConfig = field(default_factory=ImageCheckConfig)
     state: StateConfig = field(default_factory=StateConfig)
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    plausibility: PlausibilityConfig = field(default_factory=PlausibilityConfig)
+    # The check after an interruption: looser than the start-up's, because a stream's later
+    # postures lie farther from the calibration's keyframes. On real clips (246 re-acquisitions
+    # after freezes) the consistent share fell to 0.27 and the median error rose to 8 px while
+    # the angle stayed within 2.3 deg of the uninterrupted run's (docs/decisions).
+    reverify: RegistrationConfig = field(
+        default_factory=lambda: RegistrationConfig(min_healthy_share=0.25, max_fb_error_px=4.0)
+    )
+
+    @property
+    def max_age_s(self) -> float:
+        """The age bound: no frame older than this leaves Valid (wall time base)."""
+        return self.max_age_periods * self.period_s
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,11 +103,18 @@ class Iteration:
     frame: Frame | None
     estimate: Estimate | None
     health: Health
-    state: wire.State
+    state: wire.State  # what its angle frame said (at the send)
     transition: Transition | None
     angle_sent: bool  # an angle frame left (the send did not fail)
     valid: bool  # ... flagged valid
     latency_ms: float | None  # frame host time to just after its angle frame was sent, or None
+    # From imaging (the device's time stamp on the host clock) to just before the angle
+    # frame's send, or None without a frame; on the stream time base, from the frame's receipt.
+    image_age_ms: float | None = None
+    report: wire.AngleReport | None = None  # what the angle frame said (None: none sent)
+    counter: int | None = None  # the angle frame's E2E alive counter (None: none sent)
+    skipped: int = 0  # late frames passed over before this one
+    reverified: bool | None = None  # this frame re-acquired and verified the points: passed?
 
 
 @dataclass
@@ -97,7 +124,11 @@ class RunStats:
     timeouts: int = 0
     disconnects: int = 0
     overruns: int = 0  # iterations whose work took longer than a frame period
-    reacquisitions: int = 0  # re-acquisitions the loop asked for (too few points)
+    reacquisitions: int = 0  # verified re-acquisitions the loop ran after an interruption
+    reverify_failures: int = 0  # ... that did not pass (the angle stayed not valid)
+    late_skipped: int = 0  # frames older than the age bound, passed over for a newer one
+    late_frames: int = 0  # frames processed but older than the bound at their send
+    geometry_changes: int = 0  # frames of another size than the model's (FAULT)
     quality_sum: float = 0.0  # of the angle frames' quality, over the frames with an estimate
     quality_min: float = math.inf
     angle_frames_sent: int = 0
@@ -142,6 +173,22 @@ class RuntimeLoop:
         self.sm = StateMachine(self.config.state)
         self.images = ImageCheck(self.config.image)
         self.latency = LatencyHistogram()
+        # Imaging to CAN send: the bins of the latency histogram reach 100 ms; a backlog's age
+        # lands in the overflow bin, and its true size in `max_ms`.
+        self.age = LatencyHistogram()
+        self.image_clock = ImageClock()
+        keyframes = estimator.tracker.keyframes
+        self.content = ImageContent(
+            keyframes.images, self.config.period_s, self.config.plausibility
+        )
+        self._shape = keyframes.images[0].shape
+        # Set by every interruption (a condition on the image or the estimate, a gap, skipped
+        # frames): the next clean frame re-acquires every point and verifies it forward-backward
+        # before its angle may be valid ("recovery is verified, not timed").
+        self._interrupted = False
+        self._late_streak = 0
+        self._skipped = 0
+        self._last_report: wire.AngleReport | None = None
         # Each frame's whole work, the drift control after the send included: the margin to
         # the frame period (the deadline) that the latency alone no longer shows.
         self.work = LatencyHistogram()
@@ -269,7 +316,38 @@ class RuntimeLoop:
         except DeviceError:
             frame = None  # a timeout, or a frame the driver could not use
             self.stats.timeouts += 1
+        if frame is not None:
+            frame = self._newest(frame)
         return self._process(frame)
+
+    def _newest(self, frame: Frame) -> Frame:
+        """`frame`, or a newer one if it is already older than the age bound and more wait.
+
+        A loop that fell behind must not work through a backlog: each late frame would be
+        estimated and sent (not valid) one period late, and it would stay behind. So while the
+        frame in hand is too old, the next is read at once (as long as one is waiting, and for
+        at most one frame period), and the old one is counted and passed over. Skipping breaks
+        the frame-to-frame tracking, so the frame kept is an interruption's end: its points are
+        re-acquired and verified (`_process`)."""
+        self.image_clock.observe(frame.device_time_s, frame.host_time_ns)
+        if self.config.time_base != "wall":
+            return frame  # a replay faster than real time is never late
+        bound_s = self.config.max_age_s
+        deadline = time.perf_counter() + self.config.period_s
+        while (
+            self.image_clock.age_s(frame.device_time_s, self._clock_ns()) > bound_s
+            and time.perf_counter() < deadline
+        ):
+            try:
+                newer = self.source.read(0.001)
+            except DeviceError:  # nothing waiting (or the source ended): keep this one
+                break
+            self.image_clock.observe(newer.device_time_s, newer.host_time_ns)
+            self.stats.late_skipped += 1
+            self._skipped += 1
+            self._interrupted = True
+            frame = newer
+        return frame
 
     def _advance_time(self, frame: Frame | None) -> float:
         """The time base: wall clock, or stream time (device time steps, timeout steps)."""
@@ -296,49 +374,90 @@ class RuntimeLoop:
         state_before = self.sm.state
         self.stats.state_seconds[state_before.name] += dt
         estimate = None
+        reverified: bool | None = None
+        frame_late = False
+        age_s: float | None = None
         if frame is None:
             stale = self._disconnected or (
                 self._t_s - self._last_frame_t_s > c.stale_periods * c.period_s + 1e-9
             )
+            if stale:
+                self._interrupted = True
             health = Health(frame=False, stale=stale, **self._link_health())
             out_of_range = False
+        elif frame.pixels.shape != self._shape:
+            return self._geometry_changed(frame, work_start)
         else:
             self.stats.frames += 1
+            gap = self._t_s - self._last_frame_t_s > c.stale_periods * c.period_s + 1e-9
             self._last_frame_t_s = self._t_s
             self._measure_lead(frame)
             pixels = frame.pixels
-            estimate = self.estimator.observe(pixels, self._t_s)
+            blank = self.images.blank(pixels)
+            frozen = self.images.frozen(pixels)
+            if gap:
+                self._interrupted = True
+                self.content.forget()
+            unexpected = self.content.judge(pixels)
+            continuous = not self._interrupted
+            if self._interrupted and not (blank or frozen or unexpected):
+                estimate, reverified = self._reverify(pixels)
+            else:
+                estimate = self.estimator.observe(pixels, self._t_s)
+                if estimate.reacquired:  # the tracker's own, after a pause: verify it too
+                    estimate, reverified = self._reverify(pixels)
+                    continuous = False
             angle = estimate.angle_deg
             out_of_range = not (math.isfinite(angle) and abs(angle) <= c.angle_limit_deg)
+            quality = self._quality(estimate)
+            implausible = continuous and self._too_fast(angle)
+            age_s = self.image_clock.age_s(frame.device_time_s, self._clock_ns())
+            frame_late = c.time_base == "wall" and age_s > c.max_age_s
+            self.stats.late_frames += int(frame_late)
+            # Behind: this frame is too old, or older ones had to be skipped to reach it. A
+            # short spell costs only those frames' validity; a longer one is a state.
+            behind = frame_late or self._skipped > 0
+            self._late_streak = self._late_streak + 1 if behind else 0
             health = Health(
                 frame=True,
-                blank=self.images.blank(pixels),
-                frozen=self.images.frozen(pixels),
+                late=self._late_streak >= c.late_window,
+                blank=blank,
+                frozen=frozen,
+                unexpected=unexpected,
                 too_few_points=estimate.n_healthy
                 < max(c.min_healthy_points, c.min_healthy_share * self.n_kept),
+                low_quality=quality < c.plausibility.min_quality,
+                implausible=implausible,
+                unverified=reverified is False,
                 out_of_range=out_of_range,
                 **self._link_health(),
             )
             self._update_angle(angle)
-            if health.too_few_points and not (health.blank or health.frozen):
-                # Lost points stay lost until re-acquired (tracking.py): after the probe was
-                # lifted, or most points were lost, find them again from the keyframes on this
-                # image, so that the next frame can count as good. One LK pass, only while
-                # the condition holds.
-                self.estimator.tracker.reacquire(pixels)
-                self.stats.reacquisitions += 1
+            if _image_condition(health):
+                self._interrupted = True  # verified again on the next clean frame
         with self._lock:
             transition = self.sm.update(health)
             self._note(transition)
             self._send_pending()
+            # The state the angle frame carries: the watchdog thread may change it before
+            # this iteration's record is made, and the record must say what was sent.
+            sent_state = self.sm.state
             sent = valid = False
+            counter = None
             if frame is not None or health.stale:
-                valid = self.sm.valid_now and frame is not None
-                sent = self._send_angle(valid, health.stale, out_of_range, estimate)
+                valid = self.sm.valid_now and frame is not None and not frame_late
+                if frame is not None:  # its age just before the send, for the report
+                    age_s = self._age_before_send(frame)
+                    if c.time_base == "wall" and age_s > c.max_age_s:
+                        valid = False  # the pending fault frames took the last of its time
+                counter = self._send_angle(valid, health.stale, out_of_range, estimate)
+                sent = counter is not None
             latency_ms = None
             if frame is not None:
                 latency_ms = (self._clock_ns() - frame.host_time_ns) * 1e-6
                 self.latency.add(latency_ms)
+                if age_s is not None:
+                    self.age.add(age_s * 1e3)
             self._heartbeat()
         if frame is not None:
             # The drift control of this frame, after its angle is out: off the latency path,
@@ -352,9 +471,71 @@ class RuntimeLoop:
             if work_s > c.period_s:
                 self.stats.overruns += 1
         record = Iteration(
-            self._iteration, self._t_s, frame, estimate, health, self.sm.state, transition,
-            sent, valid and sent, latency_ms,
+            self._iteration, self._t_s, frame, estimate, health, sent_state, transition,
+            sent, valid and sent, latency_ms, None if age_s is None else age_s * 1e3,
+            self._last_report if sent else None, counter, self._skipped, reverified,
         )  # fmt: skip
+        self._skipped = 0
+        self._iteration += 1
+        if self.on_iteration is not None:
+            self.on_iteration(record)
+        return record
+
+    def _age_before_send(self, frame: Frame) -> float:
+        """The frame's age now (wall time base), or since its receipt (stream time base: a
+        replay's device times run ahead of the host clock, so only the host part is an age)."""
+        now_ns = self._clock_ns()
+        if self.config.time_base == "wall":
+            return self.image_clock.age_s(frame.device_time_s, now_ns)
+        return (now_ns - frame.host_time_ns) * 1e-9
+
+    def _reverify(self, pixels: GreyImage) -> tuple[Estimate, bool]:
+        """Re-acquire every point on `pixels` and verify each forward-backward (the start-up
+        registration's check, registration.py); the estimate from the points found. Passed:
+        the interruption is over, and this frame counts towards recovery like any other."""
+        result = reacquire_verified(self.estimator, pixels, self.config.reverify)
+        self.stats.reacquisitions += 1
+        self.stats.reverify_failures += int(not result.passed)
+        self._interrupted = not result.passed
+        return self.estimator.estimate(reacquired=True), result.passed
+
+    def _quality(self, estimate: Estimate) -> float:
+        """The estimate's overall quality (points, LK residual, features' range; quality.py),
+        or the healthy share for a model file without the quality reference."""
+        if estimate.quality is not None:
+            return estimate.quality.overall
+        return estimate.n_healthy / self.n_kept if self.n_kept else 0.0
+
+    def _too_fast(self, angle: float) -> bool:
+        """Did the estimate move faster than a wrist can since the last frame's?"""
+        if not math.isfinite(angle) or self._last_angle_t is None:
+            return False
+        dt = self._t_s - self._last_angle_t
+        if dt <= 0:
+            return False
+        return abs(angle - self._last_angle) / dt > self.config.plausibility.max_rate_deg_s
+
+    def _geometry_changed(self, frame: Frame, work_start: float) -> Iteration:
+        """A frame of another size than the model's: the probe's depth or the crop changed
+        under a running model, which cannot track it. FAULT (GEOMETRY_CHANGED, latched: the
+        model must be re-checked or recalibrated), angle frames not valid, heartbeat on."""
+        self.stats.geometry_changes += 1
+        health = Health(frame=True, **self._link_health())
+        with self._lock:
+            transition = self.sm.fault(wire.ErrorCode.GEOMETRY_CHANGED)
+            self._note(transition)
+            self._send_pending()
+            counter = self._send_angle(valid=False, stale=False, out_of_range=False)
+            self._heartbeat()
+        self.stats.iterations += 1
+        self.stats.state_iterations[self.sm.state.name] += 1
+        self.work.add((time.perf_counter() - work_start) * 1e3)
+        record = Iteration(
+            self._iteration, self._t_s, frame, None, health, self.sm.state, transition,
+            counter is not None, False, None, None,
+            self._last_report if counter is not None else None, counter, self._skipped,
+        )  # fmt: skip
+        self._skipped = 0
         self._iteration += 1
         if self.on_iteration is not None:
             self.on_iteration(record)
@@ -430,12 +611,9 @@ class RuntimeLoop:
 
     def _send_angle(
         self, valid: bool, stale: bool, out_of_range: bool, estimate: Estimate | None = None
-    ) -> bool:
-        quality = 0.0
-        if estimate is not None and estimate.quality is not None:
-            quality = estimate.quality.overall  # points, LK residual, features' range
-        elif estimate is not None and self.n_kept:
-            quality = estimate.n_healthy / self.n_kept  # a model file without the reference
+    ) -> int | None:
+        """One angle frame; its E2E alive counter, or None if the send failed (counted)."""
+        quality = 0.0 if estimate is None else self._quality(estimate)
         if estimate is not None:
             self.stats.quality_sum += quality
             self.stats.quality_min = min(self.stats.quality_min, quality)
@@ -448,14 +626,15 @@ class RuntimeLoop:
                 valid=valid, calibrated=True, sensor_timeout=stale, out_of_range=out_of_range
             ),
         )
+        self._last_report = report
         try:
-            self.link.send_angle(report)
+            counter = self.link.send_angle(report)
         except CanSendError:
             self.stats.can_send_errors += 1
-            return False
+            return None
         self.stats.angle_frames_sent += 1
         self.stats.valid_frames_sent += int(valid)
-        return True
+        return counter
 
     def _heartbeat(self) -> None:
         self.link.state = self.sm.state
@@ -487,6 +666,17 @@ class RuntimeLoop:
                 "max": self.latency.max_ms,
                 "bin_ms": self.latency.bin_ms,
             },
+            # Imaging to CAN send (the device's time stamp on the host clock): what an
+            # exoskeleton's control loop sees; the latency above starts at the driver.
+            "image_age_ms": {
+                "p50": self.age.percentile(50),
+                "p99": self.age.percentile(99),
+                "max": self.age.max_ms,
+                "bound": self.config.max_age_s * 1e3,
+                "bin_ms": self.age.bin_ms,
+            },
+            "late_skipped": s.late_skipped,
+            "late_frames": s.late_frames,
             "frame_work_ms": {
                 "p50": self.work.percentile(50),
                 "p99": self.work.percentile(99),
@@ -497,6 +687,9 @@ class RuntimeLoop:
             "watchdog_expiries": s.watchdog_expiries,
             "watchdog_blocked": s.watchdog_blocked,
             "reacquisitions": s.reacquisitions,
+            "reverify_failures": s.reverify_failures,
+            "geometry_changes": s.geometry_changes,
+            "image_clock_restarts": self.image_clock.restarts,
             "quality": {
                 "mean": s.quality_sum / s.frames if s.frames else None,
                 "min": s.quality_min if s.frames else None,
@@ -517,3 +710,17 @@ class RuntimeLoop:
             },
             "registration": None if s.registration is None else s.registration.as_dict(),
         }
+
+
+def _image_condition(health: Health) -> bool:
+    """A condition after which the points cannot be trusted until verified again."""
+    return (
+        health.blank
+        or health.frozen
+        or health.unexpected
+        or health.too_few_points
+        or health.low_quality
+        or health.implausible
+        or health.unverified
+        or health.out_of_range
+    )

@@ -47,6 +47,7 @@ class Registration:
     healthy_share: float
     fb_error_px: float  # median over the points LK found (inf if none)
     keyframe: int
+    passed: bool = True  # met the configuration's share and error limits
 
     def as_dict(self) -> dict[str, float | int]:
         return {
@@ -55,21 +56,20 @@ class Registration:
             "healthy_share": self.healthy_share,
             "fb_error_px": self.fb_error_px,
             "keyframe": self.keyframe,
+            "passed": self.passed,
         }
 
 
-def register(
+def reacquire_verified(
     estimator: Estimator, image: GreyImage, config: RegistrationConfig | None = None
 ) -> Registration:
-    """Re-acquire `estimator`'s points on `image`; measure; raise if too poor."""
+    """Re-acquire `estimator`'s points on `image` and check each one forward-backward.
+
+    Points found inconsistently are marked unhealthy. `Registration.passed` says whether the
+    result meets `config`: the start-up registration raises if not, the loop's recovery after
+    an interruption (runtime/loop.py) keeps the angle not valid and tries again next frame."""
     config = config or RegistrationConfig()
     tracker = estimator.tracker
-    expected = tracker.keyframes.images[0].shape
-    if image.shape != expected:  # LK cannot compare images of two sizes (a cv2 assertion)
-        raise RegistrationError(
-            f"live frames are {image.shape[1]}x{image.shape[0]} px, the model was calibrated on "
-            f"{expected[1]}x{expected[0]}: use the same probe settings and crop (--roi)"
-        )
     step = tracker.reacquire(image)
     source = tracker.keyframes.images[step.keyframe]
     start = tracker.keyframes.points[step.keyframe]
@@ -91,12 +91,29 @@ def register(
     consistent = found & (error <= config.fb_point_px)
     tracker.healthy &= consistent | ~estimator.kept  # a false match is not a start
     n_found = int(consistent.sum())
-    result = Registration(n_kept, n_found, n_found / max(n_kept, 1), fb, step.keyframe)
-    if result.healthy_share < config.min_healthy_share or not fb <= config.max_fb_error_px:
+    share = n_found / max(n_kept, 1)
+    passed = share >= config.min_healthy_share and fb <= config.max_fb_error_px
+    return Registration(n_kept, n_found, share, fb, step.keyframe, passed)
+
+
+def register(
+    estimator: Estimator, image: GreyImage, config: RegistrationConfig | None = None
+) -> Registration:
+    """Re-acquire `estimator`'s points on `image`; measure; raise if too poor."""
+    config = config or RegistrationConfig()
+    expected = estimator.tracker.keyframes.images[0].shape
+    if image.shape != expected:  # LK cannot compare images of two sizes (a cv2 assertion)
         raise RegistrationError(
-            f"start-up registration too poor: {n_found} of {n_kept} model points found "
-            f"({100 * result.healthy_share:.0f} %, need {100 * config.min_healthy_share:.0f} %), "
-            f"median forward-backward error {fb:.2f} px (limit {config.max_fb_error_px:.2f}): "
+            f"live frames are {image.shape[1]}x{image.shape[0]} px, the model was calibrated on "
+            f"{expected[1]}x{expected[0]}: use the same probe settings and crop (--roi)"
+        )
+    result = reacquire_verified(estimator, image, config)
+    if not result.passed:
+        raise RegistrationError(
+            f"start-up registration too poor: {result.n_found} of {result.n_kept} model points "
+            f"found ({100 * result.healthy_share:.0f} %, need "
+            f"{100 * config.min_healthy_share:.0f} %), median forward-backward error "
+            f"{result.fb_error_px:.2f} px (limit {config.max_fb_error_px:.2f}): "
             "check probe placement and gel, or recalibrate"
         )
     return result

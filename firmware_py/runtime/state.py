@@ -42,9 +42,14 @@ from hal.can_wire import ErrorCode, ErrorRegister, State
 CONDITION_ORDER: tuple[tuple[str, ErrorCode], ...] = (
     ("watchdog", ErrorCode.SOFTWARE),  # the loop itself stalled: nothing else was measured
     ("stale", ErrorCode.SENSOR_TIMEOUT),
+    ("late", ErrorCode.IMAGE_TOO_OLD),
     ("blank", ErrorCode.IMAGE_BLANK_OR_FROZEN),
     ("frozen", ErrorCode.IMAGE_BLANK_OR_FROZEN),
+    ("unexpected", ErrorCode.IMAGE_UNEXPECTED),
     ("too_few_points", ErrorCode.TOO_FEW_POINTS),
+    ("low_quality", ErrorCode.LOW_QUALITY),
+    ("implausible", ErrorCode.ANGLE_IMPLAUSIBLE),
+    ("unverified", ErrorCode.NOT_REVERIFIED),
     ("out_of_range", ErrorCode.ANGLE_OUT_OF_RANGE),
     ("can_send_failed", ErrorCode.CAN_OVERRUN),
     ("exo_silent", ErrorCode.HEARTBEAT_CONSUMER),
@@ -84,9 +89,14 @@ class Health:
 
     frame: bool = True  # a frame arrived this iteration (False: the read timed out)
     stale: bool = False  # no frame for more than N frame periods
+    late: bool = False  # frames older than the age bound for longer than a short window
     blank: bool = False  # low mean or variance: probe lifted, no gel
     frozen: bool = False  # identical to the previous frame for K frames
+    unexpected: bool = False  # not the calibrated tissue: unlike every keyframe, or a replay
     too_few_points: bool = False
+    low_quality: bool = False  # the estimate's quality under the bound (quality.py)
+    implausible: bool = False  # an angle step or a point motion no wrist makes in one frame
+    unverified: bool = False  # after an interruption, re-acquisition not yet verified
     out_of_range: bool = False  # the angle outside the allowed range
     can_send_failed: bool = False  # the last CAN send failed (not bus-off)
     bus_off: bool = False

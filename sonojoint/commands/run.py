@@ -25,7 +25,7 @@ from types import FrameType
 from typing import TYPE_CHECKING, Any
 
 from firmware_py.calibration.model_store import LiveProbe, ModelStore, check_live
-from firmware_py.runtime.loop import LoopConfig, RuntimeLoop, TimeBase
+from firmware_py.runtime.loop import Iteration, LoopConfig, RuntimeLoop, TimeBase
 from hal.atomic_file import write_text_atomically
 from hal.can_link import CanConfig, CanLink
 from hal.device import ProbeSource
@@ -41,6 +41,7 @@ from ..arguments import (
     positive_int,
 )
 from ..clip_files import clip_inputs
+from ..frame_log import FrameLog
 from ..outputs import check_apart, check_not_inside, check_output_file, writing
 
 if TYPE_CHECKING:
@@ -109,6 +110,13 @@ def add_parser(subparsers: Any) -> None:
         "--seconds", type=positive_float, help="stop after this long (default: until SIGTERM)"
     )
     p.add_argument("--json", type=Path, metavar="FILE", help="write run statistics as JSON")
+    p.add_argument(
+        "--log-frames",
+        type=Path,
+        metavar="FILE.csv",
+        help="one CSV row per loop iteration, streamed: frame, image age, the angle and flags "
+        "sent, state, quality, latency, the E2E counter (columns: docs/run.md)",
+    )
     p.add_argument("--roi", type=parse_roi, help="video: crop X,Y,W,H, as in evaluate")
     p.add_argument("--realtime", action="store_true", help="sim/video: pace at the frame rate")
     add_usb_id_arguments(p, "usb: the probe bridge's")
@@ -210,20 +218,26 @@ def _stop_on_signals(loop: RuntimeLoop) -> Iterator[None]:
 
 
 def run(args: argparse.Namespace) -> int:
+    log_path: Path | None = getattr(args, "log_frames", None)  # absent from demo's Namespace
     if args.json is not None:
         check_output_file(args.json, "--json")
+    if log_path is not None:
+        check_output_file(log_path, "--log-frames")
     # A path or a store id; the checksum and format version are verified on load.
     store = ModelStore(getattr(args, "store", None))
     model_path = store.resolve(args.model)
     model = store.load(model_path)
     if Path(str(args.model)).expanduser() != model_path:  # an id or P/latest: say which file
         print(f"model {args.model}: {model_path}")
-    if args.json is not None:
+    outputs = {"--json": args.json, "--log-frames": log_path}
+    if any(path is not None for path in outputs.values()):
         inputs = [model_path]
         if args.source.startswith("video:"):
             inputs += clip_inputs(Path(args.source.removeprefix("video:")))
-        check_apart({"--json": args.json}, inputs)
-        check_not_inside(args.json, "--json", store.models_dir, "the model store")
+        check_apart(outputs, inputs)
+        for what, path in outputs.items():
+            if path is not None:
+                check_not_inside(path, what, store.models_dir, "the model store")
     estimator = model.to_estimator()
     frame_shape = model.keyframes.images[0].shape
     args.model_mm_per_px = (model.metadata.get("geometry") or {}).get("mm_per_px_x")
@@ -232,6 +246,8 @@ def run(args: argparse.Namespace) -> int:
     period_s = 1.0 / model.fs_hz if model.fs_hz > 0 else PERIOD_S
     config = LoopConfig(period_s=period_s, time_base=time_base, max_seconds=args.seconds)
     exo = None
+    log = None
+    hooks: list[Callable[[Iteration], None]] = []
     with ExitStack() as stack:
         link = stack.enter_context(CanLink(can_config))
         if can_config.interface == "virtual":
@@ -239,7 +255,11 @@ def run(args: argparse.Namespace) -> int:
 
             exo = ExoHarness(can_config.channel, args.node, args.exo_node, truth, period_s)
             stack.callback(exo.close)
-        loop = RuntimeLoop(source, estimator, link, config, on_iteration=exo)
+            hooks.append(exo)
+        if log_path is not None:
+            log = stack.enter_context(FrameLog(log_path))
+            hooks.append(log)
+        loop = RuntimeLoop(source, estimator, link, config, on_iteration=_each(hooks))
         stack.enter_context(source)
         source.start()
         # The model only fits the image it was trained on: the first frame's probe settings
@@ -253,6 +273,14 @@ def run(args: argparse.Namespace) -> int:
     summary: dict[str, Any] = {"model": str(args.model), "model_file": str(model_path)}
     summary.update(source=args.source, can=args.can)
     summary.update(loop.summary())
+    summary["source_health"] = source.health.as_dict()
+    if log is not None:
+        summary["log_frames"] = {
+            "file": str(log_path),
+            "rows": log.rows,
+            "lost_rows": log.lost_rows,
+            "error": log.error,
+        }
     if exo is not None:
         summary["exoskeleton"] = exo.summary()
     lat = summary["latency_ms"]
@@ -263,6 +291,17 @@ def run(args: argparse.Namespace) -> int:
         f"{summary['overruns']} overruns, final state {summary['final_state']} "
         f"({summary['stop_reason']})"
     )
+    age = summary["image_age_ms"]
+    print(
+        f"image age (imaging to CAN send) p50 {age['p50']:.1f} ms p99 {age['p99']:.1f} ms "
+        f"max {age['max']:.1f} ms, bound {age['bound']:.1f} ms; {summary['late_skipped']} late "
+        f"frames skipped, {summary['source_health']['skipped']} skipped by the driver"
+    )
+    if log is not None:
+        if log.error is not None:
+            print(f"warning: {log.error}; {log.lost_rows} iterations not logged")
+        else:
+            print(f"wrote {log.rows} rows to {log_path}")
     quality = summary["quality"]
     if quality["mean"] is not None:
         mean, least = quality["mean"], quality["min"]
@@ -279,6 +318,18 @@ def run(args: argparse.Namespace) -> int:
             write_text_atomically(args.json, text)
         print(f"wrote {args.json}")
     return 0
+
+
+def _each(hooks: list[Callable[[Iteration], None]]) -> Callable[[Iteration], None] | None:
+    """One `on_iteration` hook calling each of `hooks` in turn (None: none)."""
+    if not hooks:
+        return None
+
+    def call(it: Iteration) -> None:
+        for hook in hooks:
+            hook(it)
+
+    return call
 
 
 def _plain(value: object) -> object:

@@ -46,9 +46,12 @@ def fresh_estimator(path: Path) -> Estimator:
 class Rig:
     """Probe, link (on a FaultyBus), exoskeleton and loop, wired as `sonojoint run` wires them."""
 
-    def __init__(self, model: Path, **loop: object) -> None:
+    def __init__(self, model: Path, realtime: bool = False, **loop: object) -> None:
+        """`realtime`: the bridge images in real time (run the loop on the wall clock then)."""
         self.channel = f"hil-{os.getpid()}-{next(_ids)}"
-        self.sim: SimProbe = sim_probe((SIZE, SIZE), seed=0, trial=1, n_cycles=CYCLES)
+        self.sim: SimProbe = sim_probe(
+            (SIZE, SIZE), seed=0, trial=1, n_cycles=CYCLES, realtime=realtime
+        )
         self.bus = FaultyBus(can.Bus(interface="virtual", channel=self.channel))
         self.link = CanLink(CanConfig(channel=self.channel), bus=self.bus)
         self.exo = ExoHarness(self.channel, 1, 16, self.sim.truth, PERIOD)
@@ -56,7 +59,8 @@ class Rig:
         # The watchdog is a wall-clock device: off unless a test asks for it, so that a busy
         # shared machine cannot turn a scheduling hiccup into a DEGRADED spell in other tests.
         loop.setdefault("watchdog_periods", None)
-        config = LoopConfig(time_base="stream", **loop)  # type: ignore[arg-type]
+        loop.setdefault("time_base", "wall" if realtime else "stream")
+        config = LoopConfig(**loop)  # type: ignore[arg-type]
         self.loop = RuntimeLoop(self.sim.probe, fresh_estimator(model), self.link, config, self.exo)
 
     def run(self, at: dict[int, Callable[[], None]] | None = None) -> list[Iteration]:
@@ -82,8 +86,8 @@ class Rig:
 def rig_factory(model_file: Path) -> Iterator[Callable[..., Rig]]:
     rigs: list[Rig] = []
 
-    def make(**loop: object) -> Rig:
-        rig = Rig(model_file, **loop)
+    def make(realtime: bool = False, **loop: object) -> Rig:
+        rig = Rig(model_file, realtime, **loop)
         rigs.append(rig)
         return rig
 
@@ -171,8 +175,9 @@ def test_the_angle_leaves_before_the_frames_drift_control(rig_factory: Callable[
         ("frozen", ErrorCode.IMAGE_BLANK_OR_FROZEN),
         ("blank", ErrorCode.IMAGE_BLANK_OR_FROZEN),
         # Most of the view without echo, the rest as before: not a blank image (that would be
-        # reported first), but most points lost; the loop re-acquires them once it is back.
-        ("shadow", ErrorCode.TOO_FEW_POINTS),
+        # reported first), but unlike every keyframe on its first frame, and most points lost
+        # after it; the loop re-acquires and verifies them once the view is back.
+        ("shadow", ErrorCode.IMAGE_UNEXPECTED),
     ],
 )
 def test_image_faults_degrade_within_3_frames_and_recover(
@@ -200,10 +205,11 @@ def test_image_faults_degrade_within_3_frames_and_recover(
     assert transition is not None and transition.fault_code is ErrorCode.NO_ERROR
     assert (0, int(State.RUNNING)) in faults_after(rig, its[r].t_s)
     assert rig.exo.node.engaged  # the exoskeleton came back after the recovery
-    if code is ErrorCode.TOO_FEW_POINTS:
+    if mode == "shadow":
         assert not any(it.health.blank for it in its[61 : k + 1])
-        during, back = its[k].estimate, its[r].estimate
-        assert during is not None and during.n_healthy < rig.loop.n_kept / 2
+        during = min((it.estimate for it in its[k:100] if it.estimate), key=lambda e: e.n_healthy)
+        back = its[r].estimate
+        assert during.n_healthy < rig.loop.n_kept / 2
         assert back is not None and back.n_healthy > 0.9 * rig.loop.n_kept
         assert rig.loop.stats.reacquisitions > 0
         assert during.quality is not None and back.quality is not None

@@ -45,11 +45,13 @@ def assert_exoskeleton_clean(stats: dict[str, Any], max_rmse_deg: float = 3.5) -
 
     The CLI's loop runs its wall-clock watchdog: on a machine this busy an iteration can stall
     past 5 frame periods, and the angles of the DEGRADED spell that follows are (rightly) not
-    valid. So "all frames accepted" is asserted only when the watchdog stayed quiet."""
+    valid. Frames older than the age bound when sent (a starved process) are not valid either.
+    So "all frames accepted" is asserted only when the loop kept up: no watchdog expiry, no
+    late frame."""
     exo = stats["exoskeleton"]
     assert exo["e2e_failures"] == 0 and exo["accepted_not_valid"] == 0
     assert exo["accepted"] == stats["can"]["valid_frames_sent"] == exo["n_compared"]
-    if stats["watchdog_expiries"] == 0:
+    if stats["watchdog_expiries"] == 0 and stats["late_frames"] == 0:
         assert exo["accepted"] >= stats["frames"] - 2  # all but the STOPPED frame (and a spare)
     assert exo["accepted"] >= stats["frames"] // 2
     assert exo["rmse_deg"] < max_rmse_deg
@@ -89,11 +91,12 @@ def test_usb_source_runs_the_driver_on_the_simulated_bridge(
     assert stats["source"] == "usb" and stats["time_base"] == "wall"
     assert stats["frames"] >= 20 and stats["timeouts"] == 0
     assert stats["device_lead_s"] < 6 * PERIOD  # a bridge in real time, like hardware
-    # On the wall clock a stalled machine can make frames late (SENSOR_TIMEOUT) or trip the
-    # watchdog (SOFTWARE): the loop is right to leave RUNNING then. Nothing else may take it
-    # out of RUNNING, and without such a spell it runs throughout.
+    # On the wall clock a stalled machine can make frames late (SENSOR_TIMEOUT, or older than
+    # the age bound: IMAGE_TOO_OLD) or trip the watchdog (SOFTWARE): the loop is right to leave
+    # RUNNING then. Nothing else may take it out of RUNNING, and without such a spell it runs
+    # throughout.
     left = [t for t in stats["transitions"] if t[1] == "RUNNING" and t[2] != "STOPPED"]
-    assert {cause for *_, cause in left} <= {"SENSOR_TIMEOUT", "SOFTWARE"}
+    assert {cause for *_, cause in left} <= {"SENSOR_TIMEOUT", "SOFTWARE", "IMAGE_TOO_OLD"}
     assert "FAULT" not in {target for _, _, target, _ in stats["transitions"]}
     if not left:
         assert stats["state_iterations"]["RUNNING"] >= stats["frames"] - 1

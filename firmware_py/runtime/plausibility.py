@@ -1,0 +1,120 @@
+"""Per-frame checks of what the frame shows, that can withhold Valid on the very frame.
+
+The health checks in health.py need no model (blank, frozen); these judge a frame against the
+model's calibration and the frames just before it:
+
+- **unexpected image** (`ImageContent`): the view is not the tissue the model was calibrated
+  on. Two measures, both on small images so that they cost well under a millisecond:
+  - *look*: the normalised correlation of the frame's thumbnail with the keyframe it
+    resembles most. Each thumbnail has its row means removed first, because a B-mode image's
+    brightness falls with depth alike in every column: without that, a mirrored image or another
+    muscle correlates as well as the right one. Under `min_look` the image is unexpected.
+  - *replay*: a frame that repeats one of the last `replay_window_s` seconds almost exactly
+    while it differs from the frame just before it, as a bridge replaying its buffer with fresh
+    timestamps does. A live image always carries fresh speckle and electronic noise, so at
+    best an older frame is as close as the previous one (a still wrist), never far closer.
+    The measure is the mean absolute grey-level difference on a strided grid of pixels (no
+    averaging, so that noise is kept): replay when the closest older frame is under
+    `replay_ratio` times the previous frame's difference.
+- **low quality**: the estimate's `Quality` (quality.py) under `min_quality`: an acoustic
+  shadow, lost contact, points far outside what calibration saw.
+- **implausible angle**: a change of the estimate faster than `max_rate_deg_s` from the last
+  estimate (only between consecutive tracked frames: after an interruption the angle may have
+  moved while nothing was measured, and the re-verification judges that frame instead).
+
+Any of them withholds Valid on its frame and counts as an interruption, after which the loop
+re-acquires and verifies the points before Valid returns (loop.py). The thresholds were chosen
+on the real clips in ../shared/data and the simulator (docs/state_machine.md, "Thresholds").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from hal.types import GreyImage
+
+THUMB_SIZE = 32  # side of the look thumbnails
+GRID_SAMPLES = 1024  # the replay check samples about this many pixels, on a strided grid
+
+
+@dataclass(frozen=True, slots=True)
+class PlausibilityConfig:
+    min_quality: float = 0.05  # Quality.overall under this: not valid
+    max_rate_deg_s: float = 1000.0  # an estimate moving faster than this between two frames
+    min_look: float = 0.5  # correlation with the closest keyframe (row means removed)
+    replay_window_s: float = 3.0  # how far back a replay is looked for
+    replay_ratio: float = 0.25  # closest older frame / previous frame difference under this
+    replay_min_gap_frames: int = 3  # older frames start this many frames back
+
+
+def look_thumbnail(image: GreyImage) -> npt.NDArray[np.float32]:
+    """A unit-norm thumbnail with each row's mean removed (so depth brightness cancels)."""
+    small = cv2.resize(image, (THUMB_SIZE, THUMB_SIZE), interpolation=cv2.INTER_AREA)
+    thumb = small.astype(np.float32)
+    thumb -= thumb.mean(axis=1, keepdims=True)
+    vec = thumb.ravel()
+    norm = float(np.linalg.norm(vec))
+    return vec / norm if norm > 0 else vec
+
+
+class ImageContent:
+    """Does the frame show the calibrated tissue, live? (`look` and `replay`, above.)
+
+    Memory is fixed at start: the keyframes' thumbnails and a ring of `replay_window_s` of
+    grids of about `GRID_SAMPLES` pixels each (190 x 1 kB at 63 Hz)."""
+
+    def __init__(
+        self, keyframes: list[GreyImage], period_s: float, config: PlausibilityConfig
+    ) -> None:
+        self.config = config
+        self._thumbs = np.stack([look_thumbnail(k) for k in keyframes])
+        height, width = keyframes[0].shape
+        self._step = max(1, round(math.sqrt(height * width / GRID_SAMPLES)))
+        grid_shape = keyframes[0][:: self._step, :: self._step].shape
+        n = max(round(config.replay_window_s / period_s), config.replay_min_gap_frames + 1)
+        self._ring = np.zeros((n, *grid_shape), dtype=np.int16)
+        self._count = 0  # grids stored (the ring holds min(count, n) of them)
+        self._scratch = np.zeros_like(self._ring)
+        self.look = math.nan  # the last frame's, for reports
+        self.replay_ratio = math.nan
+
+    def judge(self, image: GreyImage) -> bool:
+        """True if the frame is unexpected (unlike every keyframe, or a replay)."""
+        c = self.config
+        self.look = float(np.max(self._thumbs @ look_thumbnail(image)))
+        grid = image[:: self._step, :: self._step].astype(np.int16)
+        replay = self._replayed(grid)
+        n = len(self._ring)
+        self._ring[self._count % n] = grid
+        self._count += 1
+        return replay or self.look < c.min_look
+
+    def _replayed(self, grid: npt.NDArray[np.int16]) -> bool:
+        """Is `grid` far closer to a frame of the last seconds than to the previous frame?"""
+        c = self.config
+        self.replay_ratio = math.nan
+        n = len(self._ring)
+        stored = min(self._count, n)
+        if stored <= c.replay_min_gap_frames or self._ring.shape[1:] != grid.shape:
+            return False
+        previous = self._ring[(self._count - 1) % n]
+        previous_diff = float(np.mean(np.abs(grid - previous)))
+        if previous_diff <= 0:
+            return False  # the same image twice: the frozen check's case, not a replay
+        # The slots of the frames at least `replay_min_gap_frames` back.
+        ages = np.arange(c.replay_min_gap_frames, stored + 1)
+        slots = (self._count - ages) % n
+        diff = np.subtract(self._ring[slots], grid, out=self._scratch[: len(slots)])
+        np.abs(diff, out=diff)
+        closest = float(diff.reshape(len(slots), -1).mean(axis=1).min())
+        self.replay_ratio = closest / previous_diff
+        return self.replay_ratio < c.replay_ratio
+
+    def forget(self) -> None:
+        """After a gap in the stream: the frames before it are no reference for "previous"."""
+        self._count = 0
