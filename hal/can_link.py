@@ -21,6 +21,48 @@ an injectable clock, plain integer counters.
 Heartbeats are sent from `poll(now_ns)`, which the runtime loop calls every iteration (it runs
 at the frame rate, or on its read timeouts when frames stop): so a loop that hangs stops its
 heartbeat, which is what a heartbeat is for. The link is used from one thread.
+
+Receiving: `poll` reads every frame that is pending, up to a budget. python-can's
+`BusABC.recv(timeout=0)` returns None at the first frame a *software* filter rejects (`recv`
+gives up once its timeout has passed, and a timeout of 0 has always passed), so a bus with
+software filters would yield about one frame per poll while other traffic (a CiA 402 drive's
+PDOs at 1 kHz, our own frames looped back by udp_multicast) piles up in front of the
+exoskeleton's heartbeat. So the link installs no software filters and filters every frame
+itself (the exoskeleton's heartbeat, error frames; everything else is read and dropped). On
+socketcan it still hands python-can the heartbeat filter, because python-can puts it into the
+kernel (CAN_RAW_FILTER) and reports the frames as already filtered: the kernel then passes only
+the heartbeat and error frames (CAN_RAW_ERR_FILTER is separate), and `recv` returns None only on
+an empty queue. Every other interface is opened without filters (virtual and udp_multicast
+filter only in Python; hardware interfaces may filter in the driver or fall back to Python,
+frame by frame). Reading past python-can's filters with its private `_recv_internal` would also
+work, but that method is documented as never to be called directly, and plug-in interfaces may
+implement only `recv`. A bus handed in must not carry software filters (refused).
+
+The budget (`CanConfig.rx_budget_frames`, 256) bounds one poll's work, so a flood cannot starve
+the loop: 256 frames at 63 polls/s is 16 000 frames/s, more than a 500 kbit/s bus carries at
+any frame length and more than 1 Mbit/s carries with 2 or more data bytes (a 1 kHz flood plus
+our own loop-back is about 17 frames a poll). A poll that reads its whole budget without
+finding the queue empty is counted (`stats.rx_budget_exhausted`); the rest is read by the next
+polls. `stats.rx_frames` counts every frame read, whatever its ID.
+
+Frame losses below the link: python-can does not tell when the kernel drops frames because a
+receive queue is full (socketcan does not request SO_RXQ_OVFL, udp_multicast's datagrams are
+dropped by the socket layer unseen, the virtual bus's queue is unbounded), so the link cannot
+count those; `rx_budget_exhausted` going up poll after poll is the warning that comes first. A
+CAN controller's own receive overrun arrives as an error frame on socketcan (controller
+problem, RX overflow) and is counted in `stats.rx_overflows`.
+
+The exoskeleton's heartbeat time: message time stamps are not on the link's clock (python-can
+stamps frames with the wall clock, `time.time()` or the kernel's CLOCK_REALTIME, and the link
+runs on `time.monotonic_ns` or on the loop's stream time), so a heartbeat is dated by the poll
+that reads it. When the previous poll emptied the queue, the frame arrived since then, so the
+poll time is late by less than one poll period, and silence is flagged at most two poll
+periods after the timeout has passed since the last heartbeat (its date, then the poll that
+notices). When the previous poll left frames pending, a frame read now may have waited since
+the last poll that found the queue empty, and is dated by that poll instead, the earliest it
+can have arrived: a backlog can make the exoskeleton look silent early, never alive late. A
+heartbeat so dated never moves the last-heard time backwards, and one older than the timeout
+when it is read does not make the exoskeleton alive.
 """
 
 from __future__ import annotations
@@ -59,6 +101,14 @@ class CanBusOffError(CanSendError):
     """The CAN controller is bus-off: nothing can be sent until it recovers."""
 
 
+# 256 frames a poll: 16 000 frames/s at 63 polls/s (module docstring).
+RX_BUDGET_FRAMES = 256
+
+# Interfaces whose filters python-can hands to the kernel, so that `recv` never stops at a
+# frame it rejects itself (socketcan: CAN_RAW_FILTER, frames reported as already filtered).
+KERNEL_FILTER_INTERFACES = frozenset({"socketcan"})
+
+
 class LinkStatus(Enum):
     OK = "ok"
     SEND_FAILING = "send_failing"  # the last send failed, the bus is not known to be off
@@ -77,6 +127,7 @@ class CanConfig:
     send_timeout_s: float = 0.002  # bounds how long one frame may block the loop
     exo_heartbeat_timeout_s: float = 0.35  # 3.5 heartbeat periods without one: exo silent
     heartbeat_period_s: float = wire.HEARTBEAT_PERIOD_S
+    rx_budget_frames: int = RX_BUDGET_FRAMES  # at most this many frames read per poll
     extra: dict[str, Any] = field(default_factory=dict)  # any other python-can Bus keyword
 
     def __post_init__(self) -> None:
@@ -88,6 +139,12 @@ class CanConfig:
             raise CanConfigError(f"CAN node_id and exo_node_id are both {self.node_id}")
         if self.bitrate <= 0 or self.heartbeat_period_s <= 0 or self.send_timeout_s < 0:
             raise CanConfigError("CAN bitrate and heartbeat period must be > 0, timeout >= 0")
+        if self.rx_budget_frames < 1:
+            raise CanConfigError(f"CAN rx_budget_frames must be >= 1, got {self.rx_budget_frames}")
+        if "can_filters" in self.extra:
+            raise CanConfigError(
+                "CAN option can_filters is not supported: the link filters the frames itself"
+            )
 
     @classmethod
     def from_spec(cls, spec: str, **kwargs: Any) -> CanConfig:
@@ -112,12 +169,17 @@ class CanConfig:
 
     def open_bus(self) -> can.BusABC:
         """A python-can Bus for this configuration; `CanInterfaceError` if it cannot be opened."""
+        # Filters only where python-can applies them in the kernel (module docstring): given
+        # explicitly, None included, so that no CAN_CONFIG or can.ini filter can sneak in.
+        filters: list[can.typechecking.CanFilter] | None = None
+        if self.interface in KERNEL_FILTER_INTERFACES:
+            filters = [{"can_id": wire.heartbeat_id(self.exo_node_id), "can_mask": 0x7FF}]
         try:
             return can.Bus(
                 interface=self.interface,
                 channel=self.channel,
                 bitrate=self.bitrate,
-                can_filters=[{"can_id": wire.heartbeat_id(self.exo_node_id), "can_mask": 0x7FF}],
+                can_filters=filters,
                 **self.extra,
             )
         # Any exception: python-can's back ends are third-party drivers, and one whose native
@@ -144,9 +206,17 @@ class CanLinkStats:
     consecutive_failures: int = 0
     exo_heartbeats: int = 0
     exo_heartbeat_timeouts: int = 0  # transitions of the exoskeleton to silent
+    rx_frames: int = 0  # every frame read, whatever its ID (our own looped back included)
+    rx_budget_exhausted: int = 0  # polls that read their whole budget, the queue not yet empty
+    rx_overflows: int = 0  # error frames saying the controller's receive buffer overflowed
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
+
+
+def _filters_in_kernel(bus: can.BusABC) -> bool:
+    """Whether python-can applies `bus`'s filters below itself (KERNEL_FILTER_INTERFACES)."""
+    return type(bus).__module__.startswith("can.interfaces.socketcan")
 
 
 def _is_bus_off_error(e: can.CanError) -> bool:
@@ -179,6 +249,11 @@ class CanLink(Closeable):
         self._exo_hb_id = wire.heartbeat_id(self.config.exo_node_id)
         self.data_id = wire.e2e_data_id(self._angle)
         self._clock_ns = clock_ns
+        if bus is not None and bus.filters and not _filters_in_kernel(bus):
+            raise CanConfigError(
+                "a bus handed to CanLink must have no can_filters: python-can applies them in "
+                "software, where recv(timeout=0) stops at the first frame they reject"
+            )
         self._bus = bus
         self._owns_bus = bus is None
         self.stats = CanLinkStats()
@@ -191,6 +266,8 @@ class CanLink(Closeable):
         self._exo_alive = False
         self._exo_silent = False
         self._first_poll_ns: int | None = None
+        self._rx_backlog = False  # the last poll left frames pending (or ended in an error)
+        self._rx_empty_ns: int | None = None  # when a poll last found the receive queue empty
         self.exo_state: int | None = None  # the NMT state byte of the last exo heartbeat
 
     # -- life cycle -------------------------------------------------------------------------
@@ -313,13 +390,12 @@ class CanLink(Closeable):
             self._first_poll_ns = now
         self._drain(now)
         timeout_ns = self.config.exo_heartbeat_timeout_s * 1e9
-        if (
-            self._exo_alive
-            and self._exo_last_ns is not None
-            and now - self._exo_last_ns > timeout_ns
-        ):
-            self._exo_alive = False
+        # Alive: heard within the timeout. Decided here, after the read, not per frame: a
+        # heartbeat read out of a backlog may already be older than the timeout.
+        heard = self._exo_last_ns is not None and now - self._exo_last_ns <= timeout_ns
+        if self._exo_alive and not heard:
             self.stats.exo_heartbeat_timeouts += 1
+        self._exo_alive = heard
         # Silent: heard before and timed out since, or never heard for a whole timeout after
         # the first poll (an exoskeleton that is off or unplugged at start-up).
         self._exo_silent = not self._exo_alive and (
@@ -333,24 +409,43 @@ class CanLink(Closeable):
             self._next_hb_ns = due + period_ns if now - due < period_ns else now + period_ns
             self.send_heartbeat()
 
-    def _drain(self, now: int, max_frames: int = 64) -> None:
+    def _drain(self, now: int) -> None:
+        """Read what is pending, at most `rx_budget_frames` frames (module docstring)."""
         bus = self.bus
-        for _ in range(max_frames):
+        # When the frames read now arrived at the earliest: after the last poll that found the
+        # queue empty; with no backlog that was the previous poll, and the poll time is used.
+        since = self._rx_empty_ns if self._rx_empty_ns is not None else self._first_poll_ns
+        heard_ns = since if self._rx_backlog and since is not None else now
+        self._rx_backlog = True  # until the queue is seen empty
+        for _ in range(self.config.rx_budget_frames):
             try:
                 msg = bus.recv(timeout=0.0)
             except can.CanError:
                 return  # a receive error says nothing a send will not say more precisely
             if msg is None:
+                self._rx_backlog = False
+                self._rx_empty_ns = now
                 return
-            if msg.is_error_frame:
-                self.stats.error_frames += 1
-                if msg.arbitration_id & wire.CAN_ERR_BUSOFF:
-                    self._enter_bus_off()
-            elif msg.arbitration_id == self._exo_hb_id and not msg.is_extended_id and msg.dlc >= 1:
-                self.stats.exo_heartbeats += 1
-                self.exo_state = msg.data[0]
-                self._exo_last_ns = now
-                self._exo_alive = True
+            self.stats.rx_frames += 1
+            self._receive(msg, heard_ns)
+        self.stats.rx_budget_exhausted += 1
+
+    def _receive(self, msg: can.Message, heard_ns: int) -> None:
+        if msg.is_error_frame:
+            self.stats.error_frames += 1
+            if msg.arbitration_id & wire.CAN_ERR_BUSOFF:
+                self._enter_bus_off()
+            if (
+                msg.arbitration_id & wire.CAN_ERR_CRTL
+                and msg.dlc >= 2
+                and msg.data[1] & wire.CAN_ERR_CRTL_RX_OVERFLOW
+            ):
+                self.stats.rx_overflows += 1
+        elif msg.arbitration_id == self._exo_hb_id and not msg.is_extended_id and msg.dlc >= 1:
+            self.stats.exo_heartbeats += 1
+            self.exo_state = msg.data[0]
+            last = self._exo_last_ns
+            self._exo_last_ns = heard_ns if last is None else max(last, heard_ns)
 
     @property
     def exo_alive(self) -> bool:

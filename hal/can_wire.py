@@ -42,8 +42,10 @@ COUNTER_MODULO = 15  # profile 1: counter values 0..14; 0xF is invalid
 HEARTBEAT_PERIOD_S = 0.1
 
 # socketcan error frames (linux/can/error.h): the class bits in the arbitration ID
+CAN_ERR_CRTL = 0x00000004  # controller problem; the details in data[1]
 CAN_ERR_BUSOFF = 0x00000040
 CAN_ERR_RESTARTED = 0x00000100
+CAN_ERR_CRTL_RX_OVERFLOW = 0x01  # data[1] of a CAN_ERR_CRTL frame: receive buffer overflow
 
 
 class State(IntEnum):
