@@ -1,11 +1,15 @@
-"""Shared pieces of the CAN tests: a private virtual channel, a virtual clock, a reference CRC."""
+"""Shared pieces of the CAN tests: a private virtual channel, a virtual clock, a reference CRC,
+and a udp_multicast bus between processes (or a skip saying why there is none)."""
 
 from __future__ import annotations
 
 import itertools
 import os
+import socket
+import time
 
 import can
+import pytest
 
 from hal import can_wire as wire
 
@@ -32,6 +36,33 @@ class Clock:
 
 def virtual(ch: str) -> can.BusABC:
     return can.Bus(interface="virtual", channel=ch)
+
+
+GROUP = "239.74.163.2"  # python-can's default IPv4 group for udp_multicast
+
+
+def free_udp_port() -> int:
+    """A port of the test's own: the socket binds it on every interface, so the group alone does
+    not keep parallel runs on one host apart."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("", 0))
+        return int(s.getsockname()[1])
+
+
+def multicast_bus(port: int) -> can.BusABC:
+    """A bus on the group, or a skip saying why (no msgpack, no multicast route here)."""
+    try:
+        bus = can.Bus(interface="udp_multicast", channel=GROUP, port=port)
+    except (can.CanError, OSError, ImportError) as err:
+        pytest.skip(f"python-can udp_multicast unavailable here ({err})")
+    bus.send(can.Message(arbitration_id=0x7FF, data=b"\x00", is_extended_id=False))
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline:
+        msg = bus.recv(0.1)
+        if msg is not None and msg.arbitration_id == 0x7FF:
+            return bus  # multicast comes back to this host: the other process will hear it
+    bus.shutdown()
+    pytest.skip("udp_multicast frames do not loop back on this host")
 
 
 def crc8_j1850(data: bytes, init: int = 0xFF, xor_out: int = 0xFF) -> int:

@@ -19,45 +19,21 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import can
-import pytest
 
 from hal import can_wire as wire
 from sim_devices.exoskeleton import ExoConfig, ExoskeletonNode
 
+from ..can.helpers import GROUP, free_udp_port, multicast_bus
 from .sim_params import CYCLES
 
-GROUP = "239.74.163.2"  # python-can's default IPv4 group for udp_multicast
 NODE, EXO = 1, 16
 ANGLE_ID, HEARTBEAT_ID = wire.angle_id(NODE), wire.heartbeat_id(NODE)
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("", 0))
-        return int(s.getsockname()[1])
-
-
-def multicast_bus(port: int) -> can.BusABC:
-    """A bus on the group, or a skip saying why (no msgpack, no multicast route here)."""
-    try:
-        bus = can.Bus(interface="udp_multicast", channel=GROUP, port=port)
-    except (can.CanError, OSError, ImportError) as err:
-        pytest.skip(f"python-can udp_multicast unavailable here ({err})")
-    bus.send(can.Message(arbitration_id=0x7FF, data=b"\x00", is_extended_id=False))
-    deadline = time.monotonic() + 2.0
-    while time.monotonic() < deadline:
-        msg = bus.recv(0.1)
-        if msg is not None and msg.arbitration_id == 0x7FF:
-            return bus  # multicast comes back to this host: the other process will hear it
-    bus.shutdown()
-    pytest.skip("udp_multicast frames do not loop back on this host")
 
 
 class Watcher:
