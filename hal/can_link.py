@@ -447,6 +447,20 @@ class CanLink(Closeable):
             last = self._exo_last_ns
             self._exo_last_ns = heard_ns if last is None else max(last, heard_ns)
 
+    def receive_note(self) -> str | None:
+        """One line for the user if frames were read late or lost on the way in, else None."""
+        s = self.stats
+        parts = []
+        if s.rx_budget_exhausted:
+            parts.append(
+                f"{s.rx_budget_exhausted} polls read their whole budget of "
+                f"{self.config.rx_budget_frames} frames with more pending (the bus carries more "
+                "than the link reads: frames read late, and the kernel may have dropped some)"
+            )
+        if s.rx_overflows:
+            parts.append(f"{s.rx_overflows} receive overflows reported by the CAN controller")
+        return "CAN receive: " + "; ".join(parts) if parts else None
+
     @property
     def exo_alive(self) -> bool:
         """True while the exoskeleton's heartbeat keeps coming (as of the last `poll`)."""

@@ -263,6 +263,8 @@ def run(args: argparse.Namespace) -> int:
         f"{summary['overruns']} overruns, final state {summary['final_state']} "
         f"({summary['stop_reason']})"
     )
+    if (note := link.receive_note()) is not None:
+        print(note)
     quality = summary["quality"]
     if quality["mean"] is not None:
         mean, least = quality["mean"], quality["min"]

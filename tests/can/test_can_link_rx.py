@@ -91,7 +91,7 @@ def test_every_exo_heartbeat_is_read_in_the_poll_after_it_under_a_foreign_flood(
             assert link.stats.exo_heartbeats == k + 1 and link.exo_state == state
             assert link.exo_alive
         assert link.stats.rx_frames == 30 * (n_foreign + 1)
-        assert link.stats.rx_budget_exhausted == 0
+        assert link.stats.rx_budget_exhausted == 0 and link.receive_note() is None
     finally:
         link.close()
 
@@ -182,6 +182,8 @@ def test_a_backlog_beyond_the_budget_is_read_over_the_next_polls_and_counted(
         assert read == [budget, budget, budget, 1001 - 3 * budget, 0]
         assert link.stats.rx_budget_exhausted == 3
         assert link.stats.exo_heartbeats == 1
+        note = link.receive_note()  # what `run` prints
+        assert note is not None and note.startswith("CAN receive: 3 polls read their whole")
     finally:
         link.close()
 
@@ -232,6 +234,8 @@ def test_controller_rx_overflow_and_error_frames_reach_a_configured_link(
         link.poll(0)
         assert link.stats.error_frames == 2 and link.stats.rx_overflows == 1
         assert link.stats.rx_frames == 3
+        note = link.receive_note()
+        assert note == "CAN receive: 1 receive overflows reported by the CAN controller"
     finally:
         link.close()
 
