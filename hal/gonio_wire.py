@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import struct
 from binascii import crc_hqx
+from collections.abc import Callable
 from dataclasses import dataclass
 
 SYNC = b"\xa5\x5a"
@@ -34,6 +35,9 @@ RESULT_UNKNOWN = 2
 STATUS_CH0_SATURATED = 0x01
 STATUS_CH1_SATURATED = 0x02
 STATUS_SENSOR_OPEN = 0x04  # the sensor cable is unplugged from the adapter
+# Bits 3-7 are reserved and always 0: a DATA frame with any of them set is not a real frame
+# (most frames that slipped bytes turn into while still passing the CRC have some set).
+STATUS_RESERVED = 0xFF & ~(STATUS_CH0_SATURATED | STATUS_CH1_SATURATED | STATUS_SENSOR_OPEN)
 
 _DATA = struct.Struct("<HIhhB")  # seq, t_us, ch0, ch1, status
 _CMD = struct.Struct("<BBI")  # command, token, argument
@@ -127,12 +131,22 @@ def _parse(type_: int, buf: bytearray, at: int) -> Message | None:
     return None
 
 
+Accept = Callable[[Message], bool]
+"""The caller's verdict on a frame that passed the CRC: False refuses it (see `feed`)."""
+
+
 class StreamDecoder:
     """Finds frames in a byte stream that may hold garbage, lost bytes and corrupt frames.
 
     On a bad LEN or CRC it drops one byte and rescans, so a valid frame that starts inside the
-    rejected bytes is still found. Memory is bounded: at most one incomplete frame (<= 69 bytes)
-    is kept between calls to `feed`.
+    rejected bytes is still found. A frame that passes the CRC but is still refused (reserved
+    STATUS bits set, or the caller's `accept` says no) is treated the same way: it is most
+    likely a window over shifted bytes, and the real frame may begin inside it. Memory is
+    bounded: at most one incomplete frame (<= 69 bytes) is kept between calls to `feed`.
+
+    Counters: `frames` messages returned (or accepted); `data_frames` DATA frames that passed
+    the CRC, refused or not; `rejected_status` DATA frames refused for reserved STATUS bits;
+    `refused` frames the caller's `accept` refused.
     """
 
     def __init__(self) -> None:
@@ -141,12 +155,23 @@ class StreamDecoder:
         self.crc_errors = 0
         self.resyncs = 0
         self.bytes_discarded = 0
+        self.data_frames = 0
+        self.rejected_status = 0
+        self.refused = 0
 
     @property
     def pending_bytes(self) -> int:
         return len(self._buf)
 
-    def feed(self, data: bytes | bytearray | memoryview) -> list[Message]:
+    def feed(
+        self, data: bytes | bytearray | memoryview, accept: Accept | None = None
+    ) -> list[Message]:
+        """Decode what `data` completes; returns the frames found, in stream order.
+
+        `accept`, if given, is called with each frame as it is found (so a caller can act on an
+        ACK before judging the DATA that follows it); a frame it refuses is not returned and
+        its bytes are rescanned from the second one on.
+        """
         buf = self._buf
         buf += data
         out: list[Message] = []
@@ -182,9 +207,20 @@ class StreamDecoder:
                 pos += 1
                 continue
             msg = _parse(type_, buf, pos + 4)
-            if msg is not None:
-                out.append(msg)
-                self.frames += 1
+            if isinstance(msg, DataFrame):
+                self.data_frames += 1
+                if msg.status & STATUS_RESERVED:
+                    self.rejected_status += 1
+                    msg = None
+            if msg is not None and accept is not None and not accept(msg):
+                self.refused += 1
+                msg = None
+            if msg is None:  # passed the CRC, yet not a frame to trust: look inside it
+                self._discard(1)
+                pos += 1
+                continue
+            out.append(msg)
+            self.frames += 1
             pos = end + 2
         del buf[:pos]
         return out

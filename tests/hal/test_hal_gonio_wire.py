@@ -13,7 +13,7 @@ data_frames = st.builds(
     t_us=st.integers(0, 0xFFFFFFFF),
     ch0=st.integers(-32768, 32767),
     ch1=st.integers(-32768, 32767),
-    status=st.integers(0, 255),
+    status=st.integers(0, 0xFF & ~wire.STATUS_RESERVED),  # the protocol's bits; the rest are 0
 )
 
 
@@ -57,6 +57,46 @@ def test_every_valid_frame_among_random_bytes_is_found(
     # Random bytes may by chance contain a valid frame too, so `frames` is a subsequence.
     it = iter(found_data)
     assert all(any(f == g for g in it) for f in frames)
+
+
+@settings(max_examples=100, deadline=None)
+@given(frame=data_frames, reserved=st.integers(1, 0xFF).map(lambda b: b & wire.STATUS_RESERVED))
+def test_a_data_frame_with_reserved_status_bits_is_refused_and_counted(
+    frame: wire.DataFrame, reserved: int
+) -> None:
+    if not reserved:
+        return  # hypothesis drew only defined bits: nothing reserved to set
+    bad = wire.DataFrame(frame.seq, frame.t_us, frame.ch0, frame.ch1, frame.status | reserved)
+    dec = wire.StreamDecoder()
+    assert dec.feed(encode(bad) + encode(frame)) == [frame]  # the next frame is still found
+    assert dec.rejected_status == 1 and dec.data_frames == 2 and dec.crc_errors == 0
+
+
+def test_a_refused_frame_is_rescanned_so_a_real_frame_inside_it_is_found() -> None:
+    # A CRC-valid "outer" frame whose last 11 bytes are the first 11 of a real frame, as a
+    # window over shifted bytes can be: the real frame's T_US top byte and CH0 low byte are
+    # chosen to be the outer frame's CRC, and the outer STATUS (T_US byte 2) is a defined one.
+    k = 6  # where the real frame starts inside the outer one
+    t_low = 0x053344
+    head = encode(wire.DataFrame(8, t_low, 0, -11, 0))[: wire.DATA_FRAME_BYTES - k - 2]
+    outer_head = wire.SYNC + bytes((12, wire.TYPE_DATA)) + bytes(k - 4) + head
+    crc = wire.crc16(outer_head[2:])
+    inner_frame = wire.DataFrame(8, t_low | (crc & 0xFF) << 24, crc >> 8, -11, 0)
+    inner = encode(inner_frame)
+    outer = outer_head + crc.to_bytes(2, "little")
+    assert outer[k:] == inner[: wire.DATA_FRAME_BYTES - k]
+    stream = outer + inner[wire.DATA_FRAME_BYTES - k :]
+
+    trusting = wire.StreamDecoder()
+    found = trusting.feed(stream)
+    assert len(found) == 1 and found[0] != inner_frame  # taken whole, it hides the real frame
+
+    def accept(msg: wire.Message) -> bool:
+        return not (isinstance(msg, wire.DataFrame) and msg.seq == 0)  # the outer frame's SEQ
+
+    checking = wire.StreamDecoder()
+    assert checking.feed(stream, accept) == [inner_frame]
+    assert checking.refused == 1 and checking.data_frames == 2
 
 
 def test_resync_drops_one_byte_and_finds_the_frame_inside_a_false_start() -> None:
