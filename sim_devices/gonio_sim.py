@@ -33,6 +33,9 @@ from sim_devices.clock import SimClock
 
 FloatArray = npt.NDArray[np.float64]
 AngleFn = Callable[[FloatArray], "npt.ArrayLike"]
+Tamper = Callable[[int, bytes], bytes]
+"""A test's hand on the line: (index of the DATA frame since power-up, its bytes) -> the bytes
+to send instead (damaged, forged, with extra frames, or none)."""
 
 FAULTS = frozenset({"garbage", "drop_bytes", "corrupt", "wrong_baud", "unplug", "clock_drift"})
 DRIFT_PPM = 50.0  # what the "clock_drift" fault uses unless the config says otherwise
@@ -102,6 +105,9 @@ class GoniometerSimCore:
         self.lost_unplugged = 0  # frames sampled and numbered while the cable was out, not sent
         self.lost_overrun = 0  # frames overwritten in the FIFO before the host read them
         self._unplug_fault_done = False
+        self.power_cycles = 0
+        # Applied to every DATA frame after the named faults: crafted frames and fuzzing.
+        self.tamper: Tamper | None = None
         # The host clock of the URL transport's fast mode (shared with the probe in a session).
         self.clock = SimClock() if clock is None else clock
         if config.streaming_at_power_on:
@@ -191,7 +197,8 @@ class GoniometerSimCore:
             counts = self._counts(self._k, t_true)
             for k in range(len(t_true)):
                 self._k += 1
-                out += self._apply_faults(self._encode(float(t_dev[k]), counts[k]))
+                frame = self._apply_faults(self._encode(float(t_dev[k]), counts[k]))
+                out += frame if self.tamper is None else self.tamper(self.sent - 1, frame)
             if self._unplug_due():
                 self._unplug_fault_done = True  # once: after `replug` the line stays up
                 self.unplugged = True
@@ -305,6 +312,23 @@ class GoniometerSimCore:
             self._seq = (self._seq + 1) & 0xFFFF
             self.lost_unplugged += 1
         self.unplugged = False
+
+    def power_cycle(self, now_true_s: float) -> None:
+        """The adapter loses power and boots again at true time `now_true_s`.
+
+        SEQ starts over at `first_seq` and the device clock at 0; samples taken but not yet
+        sent are gone, as are queued replies. It streams again at once only if it streams at
+        power-on (a firmware that does not wait for START), as after a watchdog reset.
+        """
+        self._tx = bytearray()
+        self.clock_offset_s = -now_true_s * (1.0 + self.clock_ppm * 1e-6)
+        self._seq = self.config.first_seq & 0xFFFF
+        self.rate_hz = self.config.rate_hz
+        self.streaming = False
+        self._ahead = None
+        self.power_cycles += 1
+        if self.config.streaming_at_power_on:
+            self._begin(now_true_s)
 
     def overrun(self, until_true_s: float) -> int:
         """Samples taken before `until_true_s` and not yet sent are lost (a FIFO overrun).
