@@ -33,6 +33,8 @@ class HealthCounters:
     `resyncs` times the decoder threw bytes away to find the next frame (`bytes_discarded` how
     many); `truncated` frames shorter than their header said; `timeouts` reads that gave up;
     `stalls` endpoint halts cleared; `reconnects` times the device was found again after going away.
+    A driver with more to count extends it (the goniometer's `hal.gonio_track.GoniometerHealth`);
+    `as_dict` includes every field.
     """
 
     samples: int = 0

@@ -8,7 +8,14 @@ timeout the caller gives.
 An unplugged adapter is recovered inside `read`, as the probe is: the port is opened again
 within the caller's timeout, the sensor serial is checked, the rate set and START sent again;
 `health.reconnects` counts it, and the samples the adapter numbered while the line was down are
-counted as drops from the SEQ in START's ACK (with the host clock resolving SEQ wraps).
+counted as drops from the first SEQ after the re-plug (a DATA frame's, with the device clock
+resolving SEQ wraps, or START's ACK's, with the host clock resolving them).
+
+Frames are checked beyond their CRC (`hal.gonio_track`): reserved STATUS bits, SEQ continuity,
+device time against the SEQ step, and the angle step against what a wrist can do. A refused
+frame is counted by its reason in `health` (a `GoniometerHealth`), never delivered, and never
+moves the clock; a new track (after START, a re-plug, or an adapter restart) is taken up only
+from a run of `limits.confirm_frames` mutually consistent frames.
 """
 
 from __future__ import annotations
@@ -32,7 +39,10 @@ from .errors import (
     DeviceTimeoutError,
     ProtocolError,
 )
+from .gonio_track import FrameLimits, FrameTrack, GoniometerHealth
 from .types import AngleSample
+
+__all__ = ["FrameLimits", "Goniometer", "GoniometerConfig", "GoniometerHealth"]
 
 _COMMAND_NAMES = {
     wire.CMD_START: "START",
@@ -52,13 +62,17 @@ class GoniometerConfig:
     command_retries: int = 3
     poll_s: float = 0.01  # longest single blocking read; bounds how late a timeout is noticed
     calibration: GoniometerCalibration = field(default_factory=GoniometerCalibration)
+    limits: FrameLimits = field(default_factory=FrameLimits)  # the checks beyond the CRC
 
 
 class Goniometer(AngleSource):
-    """The driver. Counts CRC errors, resyncs and SEQ gaps in `health`; unwraps the u32 clock."""
+    """The driver. Counts CRC errors, resyncs, SEQ gaps and refused frames in `health`."""
+
+    health: GoniometerHealth
 
     def __init__(self, config: GoniometerConfig, clock_ns: ClockNs = time.monotonic_ns) -> None:
         super().__init__(clock_ns)
+        self.health = GoniometerHealth()
         self.config = config
         self.calibration = config.calibration
         self._port: Any = None
@@ -67,15 +81,16 @@ class Goniometer(AngleSource):
         self._acks: dict[int, wire.AckFrame] = {}
         self._infos: dict[int, wire.InfoFrame] = {}
         self._token = 0
-        self._last_seq: int | None = None
-        self._last_t_us = 0
-        self._wraps = 0
         self._bytes_since_frame = 0
         self._info: wire.InfoFrame | None = None
-        self.rate_hz = config.rate_hz
+        self._track = FrameTrack(
+            self.health,
+            lambda ch0, ch1: self.calibration.apply(ch0, ch1),
+            self._deliver,
+            config.rate_hz,
+            config.limits,
+        )
         self._lost: str | None = None  # why the port went away, until it is back
-        self._last_host_ns = 0  # host time of the last sample, to size an outage
-        self._resuming = False  # the next SEQ seen ends an outage: count what it missed
         # While a re-plugged adapter is being identified, its DATA waits here: if it turns out
         # to be another sensor, none of it is delivered under this sensor's calibration.
         self._held: list[tuple[wire.DataFrame, int]] | None = None
@@ -112,8 +127,13 @@ class Goniometer(AngleSource):
     def _close(self) -> None:
         self._close_port()
 
+    @property
+    def rate_hz(self) -> int:
+        """The sample rate the adapter applied (SET_RATE's ACK), or the configured one before."""
+        return round(self._track.rate_hz)
+
     def _start(self) -> None:
-        self.rate_hz = self._command(wire.CMD_SET_RATE, self.config.rate_hz).value
+        self._track.rate_hz = self._command(wire.CMD_SET_RATE, self.config.rate_hz).value
         self._command(wire.CMD_START)
 
     def _stop(self) -> None:
@@ -123,33 +143,14 @@ class Goniometer(AngleSource):
     def _on_ack(self, ack: wire.AckFrame, now_ns: int) -> None:
         # Handled in stream order, before any data frame that follows the ACK on the line.
         if ack.result == wire.RESULT_OK and ack.command == wire.CMD_START:
-            if self._resuming and self._last_seq is not None:
-                # No DATA came between the re-plug and START: its ACK ends the outage.
-                self.health.drops += self._lost_across_outage(ack.value, now_ns)
-            self._resuming = False
-            # START's ACK carries the SEQ of the first frame: even the first frames lost count.
-            self._last_seq = (ack.value - 1) & 0xFFFF
+            # START's ACK carries the SEQ of the first frame: even the first frames lost count
+            # (and, after a re-plug with no DATA before it, it ends the outage).
+            self._track.started(ack.value, now_ns)
         elif ack.result == wire.RESULT_OK and ack.command == wire.CMD_STOP:
             # STOP's ACK carries the SEQ the next frame would have had: frames lost at the very
             # end, with no later frame to reveal the gap, are counted too.
-            if self._last_seq is not None:
-                gap = (ack.value - self._last_seq - 1) & 0xFFFF
-                if gap < 0x8000:
-                    self.health.drops += gap
-            self._last_seq = None
+            self._track.stopped(ack.value)
         self._acks[ack.token] = ack
-
-    def _lost_across_outage(self, next_seq: int, now_ns: int) -> int:
-        """Samples numbered between the last one received and `next_seq`, SEQ wraps included.
-
-        SEQ alone is ambiguous past 65536 samples (65.5 s at 1 kHz); the host clock says how
-        long the line was down, which picks the number of wraps.
-        """
-        assert self._last_seq is not None
-        gap = (next_seq - self._last_seq - 1) & 0xFFFF
-        expected = (now_ns - self._last_host_ns) * 1e-9 * self.rate_hz
-        wraps = max(0, round((expected - gap) / 0x10000))
-        return gap + wraps * 0x10000
 
     def info(self) -> DeviceInfo:
         i = self._info
@@ -194,7 +195,7 @@ class Goniometer(AngleSource):
                 time.sleep(0.02)
                 continue
             self._lost = None
-            self._resuming = True
+            self._track.resumed()
             self._held = []  # a streaming adapter sends DATA before it answers INFO
             try:
                 info = self._ask_info()
@@ -207,7 +208,7 @@ class Goniometer(AngleSource):
                         f"not {self._info.serial}: its calibration does not apply; open it anew"
                     )
                 for frame, at_ns in held:
-                    self._on_data(frame, at_ns)
+                    self._track.frame(frame, at_ns)  # too late to rescan: a refusal is counted
                 self._start()
             except (DeviceDisconnectedError, DeviceTimeoutError, ProtocolError):
                 self._lost = self._lost or "it did not answer after re-opening"
@@ -253,19 +254,25 @@ class Goniometer(AngleSource):
         now_ns = self._clock_ns()
         dec = self._decoder
         frames_before = dec.frames
-        for msg in dec.feed(data):
+
+        def dispatch(msg: wire.Message) -> bool:
+            # In stream order, as the decoder finds each frame: an ACK is handled before the
+            # DATA behind it is judged, and a refused DATA frame's bytes are rescanned.
             if isinstance(msg, wire.DataFrame):
-                if self._held is not None:
-                    self._held.append((msg, now_ns))
-                else:
-                    self._on_data(msg, now_ns)
+                if self._held is None:
+                    return self._track.frame(msg, now_ns)
+                self._held.append((msg, now_ns))
             elif isinstance(msg, wire.AckFrame):
                 self._on_ack(msg, now_ns)
             elif isinstance(msg, wire.InfoFrame):
                 self._infos[msg.token] = msg
+            return True
+
+        dec.feed(data, dispatch)
         h = self.health
         h.crc_errors, h.resyncs = dec.crc_errors, dec.resyncs
         h.bytes_discarded = dec.bytes_discarded
+        h.data_frames, h.rejected_status = dec.data_frames, dec.rejected_status
         if dec.frames > frames_before:
             self._bytes_since_frame = 0
         else:
@@ -275,29 +282,12 @@ class Goniometer(AngleSource):
         self._lost = str(err) or type(err).__name__
         self._close_port()
 
-    def _on_data(self, f: wire.DataFrame, now_ns: int) -> None:
-        h = self.health
-        if self._resuming and self._last_seq is not None:
-            h.drops += self._lost_across_outage(f.seq, now_ns)  # the first frame after re-plug
-            self._last_seq = (f.seq - 1) & 0xFFFF
-        self._resuming = False
-        if self._last_seq is not None:
-            gap = (f.seq - self._last_seq - 1) & 0xFFFF
-            if gap == 0xFFFF:  # the same SEQ again: a repeat, not new data
-                h.duplicates += 1
-                return
-            if gap < 0x8000:
-                h.drops += gap
-            # else: SEQ jumped backwards by a lot, i.e. the adapter restarted; start counting anew
-        self._last_seq = f.seq
-        if f.t_us < self._last_t_us and self._last_t_us - f.t_us > 0x80000000:
-            self._wraps += 1  # the u32 microsecond clock wraps every 71.6 minutes
-        self._last_t_us = f.t_us
-        t_s = ((self._wraps << 32) + f.t_us) * 1e-6
+    def _deliver(self, f: wire.DataFrame, host_ns: int, t_us: int) -> None:
+        """A frame the track accepted (`t_us`: its device time, u32 wraps unwrapped)."""
         angle = self.calibration.apply(f.ch0, f.ch1)
-        self._samples.append(AngleSample(f.seq, t_s, now_ns, angle, f.status, (f.ch0, f.ch1)))
-        self._last_host_ns = now_ns
-        h.samples += 1
+        self._samples.append(
+            AngleSample(f.seq, t_us * 1e-6, host_ns, angle, f.status, (f.ch0, f.ch1))
+        )
 
     # -- commands ---------------------------------------------------------------------------
 

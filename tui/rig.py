@@ -19,7 +19,7 @@ from hal import discovery
 from hal.calibration import GoniometerCalibration
 from hal.device import AngleSource, ProbeSource
 from hal.errors import DeviceError, InputError
-from hal.goniometer import Goniometer, GoniometerConfig
+from hal.goniometer import Goniometer, GoniometerConfig, GoniometerHealth
 from hal.telemed import TelemedConfig, TelemedProbe
 from hal.types import Frame
 
@@ -157,7 +157,13 @@ def open_rig(options: WizardOptions, open_sim: Callable[[WizardOptions], Rig]) -
 def health_line(device: AngleSource | ProbeSource) -> str:
     """The device's counters, for a status line: what arrived and what went wrong."""
     h = device.health
-    return (
+    line = (
         f"{h.samples} samples, {h.drops} dropped, {h.duplicates} duplicates, "
         f"{h.crc_errors} CRC errors, {h.timeouts} timeouts, {h.reconnects} reconnects"
     )
+    if isinstance(h, GoniometerHealth):
+        # Frames that passed the CRC but were not real (docs/protocols.md, checks beyond it).
+        line += f", {h.rejected} implausible frames rejected"
+        if h.restarts:
+            line += f", {h.restarts} adapter restarts"
+    return line
