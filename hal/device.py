@@ -34,7 +34,8 @@ class HealthCounters:
     many); `truncated` frames shorter than their header said; `timeouts` reads that gave up;
     `stalls` endpoint halts cleared; `reconnects` times the device was found again after going away;
     `skipped` samples received but passed over because a newer one was already waiting (the
-    reader was late: it gets the newest, never a backlog).
+    reader was late: it gets the newest, never a backlog). A driver with more to count extends
+    it (the goniometer's `hal.gonio_track.GoniometerHealth`); `as_dict` includes every field.
     """
 
     samples: int = 0

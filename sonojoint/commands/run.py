@@ -302,6 +302,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"warning: {log.error}; {log.lost_rows} iterations not logged")
         else:
             print(f"wrote {log.rows} rows to {log_path}")
+    if (note := link.receive_note()) is not None:
+        print(note)
     quality = summary["quality"]
     if quality["mean"] is not None:
         mean, least = quality["mean"], quality["min"]
