@@ -39,7 +39,7 @@ import numpy.typing as npt
 from hal.types import GreyImage
 
 THUMB_SIZE = 32  # side of the look thumbnails
-GRID_SAMPLES = 1024  # the replay check samples about this many pixels, on a strided grid
+GRID_SAMPLES = 256  # the replay check samples about this many pixels, on a strided grid
 
 
 @dataclass(frozen=True, slots=True)
@@ -66,7 +66,7 @@ class ImageContent:
     """Does the frame show the calibrated tissue, live? (`look` and `replay`, above.)
 
     Memory is fixed at start: the keyframes' thumbnails and a ring of `replay_window_s` of
-    grids of about `GRID_SAMPLES` pixels each (190 x 1 kB at 63 Hz)."""
+    grids of about `GRID_SAMPLES` pixels each (190 x 0.5 kB at 63 Hz)."""
 
     def __init__(
         self, keyframes: list[GreyImage], period_s: float, config: PlausibilityConfig
@@ -106,12 +106,14 @@ class ImageContent:
         previous_diff = float(np.mean(np.abs(grid - previous)))
         if previous_diff <= 0:
             return False  # the same image twice: the frozen check's case, not a replay
-        # The slots of the frames at least `replay_min_gap_frames` back.
-        ages = np.arange(c.replay_min_gap_frames, stored + 1)
-        slots = (self._count - ages) % n
-        diff = np.subtract(self._ring[slots], grid, out=self._scratch[: len(slots)])
+        # Every stored slot at once (no gather), then the recent ones masked out: the frames
+        # less than `replay_min_gap_frames` back are the previous frame's neighbours.
+        diff = np.subtract(self._ring[:stored], grid, out=self._scratch[:stored])
         np.abs(diff, out=diff)
-        closest = float(diff.reshape(len(slots), -1).mean(axis=1).min())
+        per_frame = diff.reshape(stored, -1).mean(axis=1)
+        recent = (self._count - np.arange(1, c.replay_min_gap_frames)) % n
+        per_frame[recent[recent < stored]] = np.inf
+        closest = float(per_frame.min())
         self.replay_ratio = closest / previous_diff
         return self.replay_ratio < c.replay_ratio
 
