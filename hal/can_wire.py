@@ -86,6 +86,7 @@ class ErrorCode(IntEnum):
     ANGLE_IMPLAUSIBLE = 0xFF09  # an angle step or point motion no wrist makes in one frame
     GEOMETRY_CHANGED = 0xFF0A  # the image size changed mid-stream: the model no longer fits
     NOT_REVERIFIED = 0xFF0B  # after an interruption, the points could not be verified again
+    JUMP_HOLD = 0xFF0C  # Valid held off for a while after the stream jumped (a possible replay)
 
 
 class ErrorRegister(IntFlag):

@@ -128,6 +128,7 @@ class RunStats:
     reverify_failures: int = 0  # ... that did not pass (the angle stayed not valid)
     late_skipped: int = 0  # frames older than the age bound, passed over for a newer one
     late_frames: int = 0  # frames processed but older than the bound at their send
+    jumps: int = 0  # estimates that jumped as no wrist moves (each starts a hold)
     geometry_changes: int = 0  # frames of another size than the model's (FAULT)
     quality_sum: float = 0.0  # of the angle frames' quality, over the frames with an estimate
     quality_min: float = math.inf
@@ -189,6 +190,10 @@ class RuntimeLoop:
         self._late_streak = 0
         self._skipped = 0
         self._last_report: wire.AngleReport | None = None
+        # The last two estimates of consecutive tracked frames (t, angle), for the jump test,
+        # and the end of the hold after a jump (`_implausible`).
+        self._trajectory: deque[tuple[float, float]] = deque(maxlen=2)
+        self._hold_until_s = -math.inf
         # Each frame's whole work, the drift control after the send included: the margin to
         # the frame period (the deadline) that the latency alone no longer shows.
         self.work = LatencyHistogram()
@@ -400,7 +405,8 @@ class RuntimeLoop:
                 self.content.forget()
             unexpected = self.content.judge(pixels)
             continuous = not self._interrupted
-            if self._interrupted and not (blank or frozen or unexpected):
+            holding = self._t_s < self._hold_until_s
+            if self._interrupted and not (blank or frozen or unexpected or holding):
                 estimate, reverified = self._reverify(pixels)
             else:
                 estimate = self.estimator.observe(pixels, self._t_s)
@@ -410,7 +416,14 @@ class RuntimeLoop:
             angle = estimate.angle_deg
             out_of_range = not (math.isfinite(angle) and abs(angle) <= c.angle_limit_deg)
             quality = self._quality(estimate)
-            implausible = continuous and self._too_fast(angle)
+            # A jump on a frame that shows no tissue, or not the calibrated tissue, is that
+            # fault's; one on a frame that looks right is the stream's (a replay, a cut), even if
+            # tracking across it lowered the quality. A replay seen as such is one too.
+            explained = blank or frozen or self.content.unlike
+            implausible = self._implausible(angle, continuous, explained)
+            if self.content.replayed:
+                self._hold(c.plausibility.jump_hold_s)
+            holding = self._t_s < self._hold_until_s
             age_s = self.image_clock.age_s(frame.device_time_s, self._clock_ns())
             frame_late = c.time_base == "wall" and age_s > c.max_age_s
             self.stats.late_frames += int(frame_late)
@@ -428,6 +441,7 @@ class RuntimeLoop:
                 < max(c.min_healthy_points, c.min_healthy_share * self.n_kept),
                 low_quality=quality < c.plausibility.min_quality,
                 implausible=implausible,
+                holding=holding,
                 unverified=reverified is False,
                 out_of_range=out_of_range,
                 **self._link_health(),
@@ -506,14 +520,45 @@ class RuntimeLoop:
             return estimate.quality.overall
         return estimate.n_healthy / self.n_kept if self.n_kept else 0.0
 
-    def _too_fast(self, angle: float) -> bool:
-        """Did the estimate move faster than a wrist can since the last frame's?"""
-        if not math.isfinite(angle) or self._last_angle_t is None:
-            return False
-        dt = self._t_s - self._last_angle_t
-        if dt <= 0:
-            return False
-        return abs(angle - self._last_angle) / dt > self.config.plausibility.max_rate_deg_s
+    def _implausible(self, angle: float, continuous: bool, explained: bool) -> bool:
+        """Did the estimate move in a way no wrist moves? Judged only between consecutive
+        tracked frames (`continuous`): after an interruption the angle may have moved while
+        nothing was measured.
+
+        Two tests: the rate since the last frame (`max_rate_deg_s`), and the jump off the
+        recent trajectory (the angle extrapolated from the last two frames, `max_jump_deg`).
+        A jump on a frame that otherwise looks right (not `explained` by a blank or frozen
+        image, or one unlike every keyframe) is a stream that jumped: frames dropped without a
+        gap in their time stamps, or a bridge replaying its buffer. After a replay's first frame the frames run on
+        smoothly, the wrong moment, and nothing in them tells (re-encoded, they are not even
+        close copies of the originals): so such a jump starts a hold, `jump_hold_s` (the
+        longest replay defended against) during which Valid stays off (`Health.holding`), and
+        after which it returns only through the usual verified re-acquisition."""
+        c = self.config.plausibility
+        history = self._trajectory
+        jumped = False
+        if continuous and math.isfinite(angle) and history:
+            t1, a1 = history[-1]
+            dt = self._t_s - t1
+            if dt > 0:
+                jumped = abs(angle - a1) / dt > c.max_rate_deg_s
+                if len(history) == 2 and not jumped:
+                    t0, a0 = history[0]
+                    predicted = a1 + (a1 - a0) * dt / (t1 - t0) if t1 > t0 else a1
+                    jumped = abs(angle - predicted) > c.max_jump_deg
+        if jumped or not continuous or not math.isfinite(angle):
+            history.clear()
+        if math.isfinite(angle) and not jumped:
+            history.append((self._t_s, angle))
+        if jumped:
+            self.stats.jumps += 1
+            if not explained:
+                self._hold(c.jump_hold_s)
+        return jumped
+
+    def _hold(self, seconds: float) -> None:
+        """Valid stays off for `seconds` from now (`Health.holding`), however the frames look."""
+        self._hold_until_s = max(self._hold_until_s, self._t_s + seconds)
 
     def _geometry_changed(self, frame: Frame, work_start: float) -> Iteration:
         """A frame of another size than the model's: the probe's depth or the crop changed
@@ -689,6 +734,7 @@ class RuntimeLoop:
             "reacquisitions": s.reacquisitions,
             "reverify_failures": s.reverify_failures,
             "geometry_changes": s.geometry_changes,
+            "jumps": s.jumps,
             "image_clock_restarts": self.image_clock.restarts,
             "quality": {
                 "mean": s.quality_sum / s.frames if s.frames else None,

@@ -19,8 +19,10 @@ model's calibration and the frames just before it:
 - **low quality**: the estimate's `Quality` (quality.py) under `min_quality`: an acoustic
   shadow, lost contact, points far outside what calibration saw.
 - **implausible angle**: a change of the estimate faster than `max_rate_deg_s` from the last
-  estimate (only between consecutive tracked frames: after an interruption the angle may have
-  moved while nothing was measured, and the re-verification judges that frame instead).
+  estimate, or more than `max_jump_deg` off the line through the last two (only between
+  consecutive tracked frames: after an interruption the angle may have moved while nothing was
+  measured, and the re-verification judges that frame instead); Valid then stays off for
+  `jump_hold_s` (runtime/loop.py `_implausible` says why).
 
 Any of them withholds Valid on its frame and counts as an interruption, after which the loop
 re-acquires and verifies the points before Valid returns (loop.py). The thresholds were chosen
@@ -46,6 +48,11 @@ GRID_SAMPLES = 256  # the replay check samples about this many pixels, on a stri
 class PlausibilityConfig:
     min_quality: float = 0.05  # Quality.overall under this: not valid
     max_rate_deg_s: float = 1000.0  # an estimate moving faster than this between two frames
+    # An estimate this far off the line through the last two (deg): on the real clips' test
+    # frames the largest such departure was 2.3 deg (the 500 deg/s pushes), and 5 deg is what
+    # the fault matrix calls a wrong angle.
+    max_jump_deg: float = 5.0
+    jump_hold_s: float = 2.0  # Valid stays off this long after a jump (loop.py, `_implausible`)
     min_look: float = 0.5  # correlation with the closest keyframe (row means removed)
     replay_window_s: float = 3.0  # how far back a replay is looked for
     replay_ratio: float = 0.25  # closest older frame / previous frame difference under this
@@ -82,17 +89,20 @@ class ImageContent:
         self._scratch = np.zeros_like(self._ring)
         self.look = math.nan  # the last frame's, for reports
         self.replay_ratio = math.nan
+        self.replayed = False  # the last frame's verdicts: a replay, unlike every keyframe
+        self.unlike = False
 
     def judge(self, image: GreyImage) -> bool:
         """True if the frame is unexpected (unlike every keyframe, or a replay)."""
         c = self.config
         self.look = float(np.max(self._thumbs @ look_thumbnail(image)))
         grid = image[:: self._step, :: self._step].astype(np.int16)
-        replay = self._replayed(grid)
+        self.replayed = self._replayed(grid)
+        self.unlike = self.look < c.min_look
         n = len(self._ring)
         self._ring[self._count % n] = grid
         self._count += 1
-        return replay or self.look < c.min_look
+        return self.replayed or self.unlike
 
     def _replayed(self, grid: npt.NDArray[np.int16]) -> bool:
         """Is `grid` far closer to a frame of the last seconds than to the previous frame?"""

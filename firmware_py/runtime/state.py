@@ -49,17 +49,19 @@ CONDITION_ORDER: tuple[tuple[str, ErrorCode], ...] = (
     ("too_few_points", ErrorCode.TOO_FEW_POINTS),
     ("low_quality", ErrorCode.LOW_QUALITY),
     ("implausible", ErrorCode.ANGLE_IMPLAUSIBLE),
+    ("holding", ErrorCode.JUMP_HOLD),
     ("unverified", ErrorCode.NOT_REVERIFIED),
     ("out_of_range", ErrorCode.ANGLE_OUT_OF_RANGE),
     ("can_send_failed", ErrorCode.CAN_OVERRUN),
     ("exo_silent", ErrorCode.HEARTBEAT_CONSUMER),
 )
 
-# Conditions that are not this node's fault and do not escalate DEGRADED to FAULT however long
-# they last: the exoskeleton going silent (it may be rebooting). Our estimate is still good, but
+# Conditions that do not escalate DEGRADED to FAULT however long they last: the exoskeleton
+# going silent (not this node's fault: it may be rebooting; our estimate is still good, but
 # nobody is known to be listening, so it is not flagged valid; recovery is the usual M good
-# frames once its heartbeat is back.
-NON_ESCALATING = frozenset({ErrorCode.HEARTBEAT_CONSUMER})
+# frames once its heartbeat is back), and the timed hold after a jump in the stream (a wait,
+# not a failure: the jump itself was counted).
+NON_ESCALATING = frozenset({ErrorCode.HEARTBEAT_CONSUMER, ErrorCode.JUMP_HOLD})
 
 _COMMUNICATION_CODES = {
     ErrorCode.COMMUNICATION,
@@ -95,7 +97,8 @@ class Health:
     unexpected: bool = False  # not the calibrated tissue: unlike every keyframe, or a replay
     too_few_points: bool = False
     low_quality: bool = False  # the estimate's quality under the bound (quality.py)
-    implausible: bool = False  # an angle step or a point motion no wrist makes in one frame
+    implausible: bool = False  # an angle step or jump no wrist makes in one frame
+    holding: bool = False  # within the hold after such a jump (loop.py `_implausible`)
     unverified: bool = False  # after an interruption, re-acquisition not yet verified
     out_of_range: bool = False  # the angle outside the allowed range
     can_send_failed: bool = False  # the last CAN send failed (not bus-off)
