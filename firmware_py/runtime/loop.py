@@ -529,11 +529,12 @@ class RuntimeLoop:
         recent trajectory (the angle extrapolated from the last two frames, `max_jump_deg`).
         A jump on a frame that otherwise looks right (not `explained` by a blank or frozen
         image, or one unlike every keyframe) is a stream that jumped: frames dropped without a
-        gap in their time stamps, or a bridge replaying its buffer. After a replay's first frame the frames run on
-        smoothly, the wrong moment, and nothing in them tells (re-encoded, they are not even
-        close copies of the originals): so such a jump starts a hold, `jump_hold_s` (the
-        longest replay defended against) during which Valid stays off (`Health.holding`), and
-        after which it returns only through the usual verified re-acquisition."""
+        gap in their time stamps, or a bridge replaying its buffer. After a replay's first
+        frame the frames run on smoothly, the wrong moment, and nothing in them tells
+        (re-encoded, they are not even close copies of the originals): so such a jump starts
+        a hold, `jump_hold_s` (the longest replay defended against) during which Valid stays
+        off (`Health.holding`), and after which it returns only through the usual verified
+        re-acquisition."""
         c = self.config.plausibility
         history = self._trajectory
         jumped = False
