@@ -449,6 +449,10 @@ class RuntimeLoop:
             self._update_angle(angle)
             if _image_condition(health):
                 self._interrupted = True  # verified again on the next clean frame
+                # The replay check compares a frame with its predecessor: only an unbroken run
+                # of good frames is a reference (after a freeze or a mirror, the next live frame
+                # is far from the last one and looks like a replay of some older frame).
+                self.content.forget()
         with self._lock:
             transition = self.sm.update(health)
             self._note(transition)

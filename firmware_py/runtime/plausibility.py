@@ -128,5 +128,5 @@ class ImageContent:
         return self.replay_ratio < c.replay_ratio
 
     def forget(self) -> None:
-        """After a gap in the stream: the frames before it are no reference for "previous"."""
+        """After a gap or a bad frame: the frames before it are no reference for "previous"."""
         self._count = 0

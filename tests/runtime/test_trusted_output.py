@@ -87,7 +87,10 @@ def test_image_fault_sends_no_wrong_valid_angle(
     # Back to RUNNING after the fault, only through a verified re-acquisition.
     r = first_index(its, lambda it: it.state is State.RUNNING, END)
     assert any(it.reverified for it in its[END:r])
-    assert r - END < 63  # within a second of the image being right again
+    # Within a second of the image being right again; a replay's end is a jump in the stream,
+    # after which Valid is held off for `jump_hold_s` first (loop.py `_implausible`).
+    hold_frames = round(rig.loop.config.plausibility.jump_hold_s * 63) if mode == "replay" else 0
+    assert r - END < 63 + hold_frames
     assert sum(it.valid for it in its[r:]) >= 0.9 * len(its[r:])
     assert_safe(rig)
 
