@@ -3,6 +3,7 @@
     python -m bench                      # all of them
     python -m bench pipeline evaluate    # some of them (names without the bench_ prefix)
     python -m bench --quick              # real-data accuracy on the passive split only
+                                         # (the fault matrix: its own --quick)
 
 A bench that fails is recorded with its error and the others still run. The real-data benches
 share one in-memory cache of decoded clips and of stream results, so running them together
@@ -15,6 +16,7 @@ import argparse
 import importlib
 import json
 import os
+import shlex
 import subprocess
 import sys
 import time
@@ -38,6 +40,7 @@ NAMES = (
     "drift",
     "lambda",
     "quality",
+    "faults",
 )
 
 
@@ -103,6 +106,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=RESULTS, help="where the JSON goes")
     args = parser.parse_args(argv)
     names = args.names or list(NAMES)
+    command = shlex.join(["python", "-m", "bench", *(sys.argv[1:] if argv is None else argv)])
     unknown = sorted(set(names) - set(NAMES))
     if unknown:
         parser.error(f"unknown bench(es) {', '.join(unknown)}; choose from {', '.join(NAMES)}")
@@ -123,6 +127,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 from bench.bench_pipeline import PASSIVE
 
                 result = module.run(splits=(PASSIVE,))
+            elif name == "faults":
+                result = module.run(quick=args.quick, command=command)
             else:
                 result = module.run()
             _reporter(name, module)(result)
