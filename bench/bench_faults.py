@@ -351,6 +351,10 @@ def markdown(result: dict[str, Any]) -> str:
         "",
         *clean_table(real),
     ]
+    scratch = sum(not r["cloned"] for r in rows)
+    if scratch:
+        out += ["", f"{scratch} faulted runs ran from the clip's start (the loop could not be "
+                "copied at the onset, or --no-clone)."]  # fmt: skip
     if real["skipped"]:
         out += ["", f"{len(real['skipped'])} cases did not fit their clip (listed in the JSON)."]
     return "\n".join(out) + "\n"

@@ -323,9 +323,11 @@ def run_clip(
         link.close()
         tap.close()
     clean_s = time.perf_counter() - t0
-    clean_deg = np.array([s.angle_deg for s in recorder.steps if s.position is not None])
-    if len(clean_deg) != len(clean):
-        raise RuntimeError(f"{rec.name}: the clean run sent {len(clean_deg)} of {len(clean)}")
+    # The clean run's angle per frame (nan where it sent none: nothing is compared with it).
+    clean_deg = np.full(len(clean), np.nan)
+    for s in recorder.steps:
+        if s.position is not None:
+            clean_deg[s.position] = s.angle_deg
     clean_sent = _resolve(recorder.steps, clean, rec, clean_deg)
     clean_count = count(clean_sent, bound_s)
     error = clean_deg - rec.angle_deg
@@ -335,7 +337,13 @@ def run_clip(
         sent = _resolve(steps, f.stream, rec, clean_deg)
         row = count(sent, bound_s)
         last_ref = max(f.stream[s.position].ref for s in steps if s.position is not None)
-        own = count(clean_sent[: last_ref + 1], bound_s)["wrong_vs_truth"]
+        # The clean run's own such frames over the same span of the clip.
+        span = [
+            c
+            for c, st in zip(clean_sent, recorder.steps, strict=True)
+            if st.position is not None and st.position <= last_ref
+        ]
+        own = count(span, bound_s)["wrong_vs_truth"]
         row.update(
             source="real",
             wrong=row["wrong_vs_clean"],
