@@ -128,6 +128,9 @@ def run_real(
             for row in clip.pop("rows"):
                 out["rows"].append({"split": split.name, **row})
             clips.append(clip)
+            if "refused" in clip:
+                say(f"{split.name} {rec.name}: the loop refused to start ({clip['refused']})")
+                continue
             c = clip["clean"]
             say(f"{split.name} {rec.name} clean: Valid {100 * c['valid_share']:.1f} %, "
                 f"RMSE {c['rmse_deg']:.2f} deg")  # fmt: skip
@@ -289,6 +292,10 @@ def clean_table(real: dict[str, Any]) -> list[str]:
             lines.append(f"| {name} | (calibration failed: {split['error']}) | | | |")
             continue
         for clip in split["clips"]:
+            if "refused" in clip:
+                why = clip["refused"].split(":")[0]  # the message's first clause
+                lines.append(f"| {name} | {clip['clip']} | {clip['frames']} | 0 % ({why}) | - |")
+                continue
             c = clip["clean"]
             lines.append(
                 f"| {name} | {clip['clip']} | {clip['frames']} | {_pct(c['valid_share'])} | "
@@ -336,7 +343,9 @@ def markdown(result: dict[str, Any]) -> str:
         ]
     over = [r for r in (*rows, *sim_rows) if r["wrong"] > 0 or r["stale_valid"] > 0]
     clean_shares = [
-        c["clean"]["valid_share"] for s in real["splits"].values() for c in s.get("clips", [])
+        c["clean"]["valid_share"] if "clean" in c else 0.0  # refused to start: none Valid
+        for s in real["splits"].values()
+        for c in s.get("clips", [])
     ]
     out += [
         f"- Real clips: {sum(max(0, r['wrong']) for r in rows)} wrong Valid frames added, "

@@ -44,6 +44,7 @@ import numpy.typing as npt
 from firmware_py.estimation.estimator import Estimator
 from firmware_py.estimation.recording import ArrayRecording
 from firmware_py.runtime.loop import Iteration, LoopConfig, RuntimeLoop
+from firmware_py.runtime.registration import RegistrationError
 from hal.can_link import CanConfig, CanLink
 from hal.types import Frame, GreyImage
 from hal.video_source import EndOfStreamError
@@ -290,7 +291,8 @@ def run_clip(
     progress: Callable[[str], None] | None = None,
     stream_for: Callable[[ArrayRecording, Case], list[Shown]] | None = None,
 ) -> dict[str, Any]:
-    """The clean run of `rec` and each case, counted (see bench/faults_count.py).
+    """The clean run of `rec` and each case, counted (see bench/faults_count.py); if the
+    loop's start-up registration refuses the clip's first frame, only why (`refused`).
 
     `stream_for(rec, case)` makes a case's frames (default `faulted_stream`; the tests hand
     in streams whose references lie, to check that the counts see it)."""
@@ -319,6 +321,8 @@ def run_clip(
     t0 = time.perf_counter()
     try:
         loop.run()
+    except RegistrationError as err:  # the loop refuses to start: nothing is sent Valid
+        return {"clip": rec.name, "frames": len(clean), "refused": str(err), "rows": []}
     finally:
         link.close()
         tap.close()
