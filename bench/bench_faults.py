@@ -225,8 +225,8 @@ def _worst(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
 def real_table(rows: Sequence[dict[str, Any]]) -> list[str]:
     lines = [
         "| fault | duration | rows | detect (worst) | recover (worst) | wrong Valid vs clean "
-        "(sum / worst row) | vs measured, added (sum) | stale Valid (sum) | largest Valid error "
-        "vs clean, deg | Valid outside the fault (least) | worst row |",
+        "(sum / worst row) | vs measured, added (rows > 0 summed) | stale Valid (sum) | "
+        "largest Valid error vs clean, deg | Valid outside the fault (least) | worst row |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     order = {label: i for i, (label, _) in enumerate(DURATIONS)}
@@ -246,7 +246,7 @@ def real_table(rows: Sequence[dict[str, Any]]) -> list[str]:
             f"{_worst_iterations(group, 'detect_iterations')} | "
             f"{_worst_iterations(group, 'recover_iterations')} | "
             f"{sum(r['wrong'] for r in group)} / {worst['wrong']} | "
-            f"{sum(r['wrong_vs_truth_added'] for r in group)} | "
+            f"{sum(max(0, r['wrong_vs_truth_added']) for r in group)} | "
             f"{sum(r['stale_valid'] for r in group)} | "
             f"{max(r['max_valid_error_vs_clean_deg'] for r in group):.1f} | "
             f"{_pct(min(r['valid_share_outside'] for r in group))} | {where} |"
@@ -322,7 +322,10 @@ def markdown(result: dict[str, Any]) -> str:
         f"a Valid frame whose image was older than {1e3 * result['age_bound_s']:.1f} ms "
         f"({result['age_bound_from']}). Detect, recover: loop iterations. Each faulted run "
         f"goes on {result['post_s']:g} s after its fault, or to the clip's end. Target: 0 "
-        "wrong and 0 stale Valid frames on every row.",
+        'wrong and 0 stale Valid frames on every row. "vs measured, added": the faulted '
+        "run's Valid frames more than the threshold from the measured angle, less the clean "
+        "run's over the same frames (negative where the fault kept frames from being Valid; "
+        "noisy where the clean run itself is near the threshold).",
         "",
     ]
     if rows:
