@@ -27,9 +27,12 @@ older than the age bound (`LoopConfig.max_image_age_s` when the loop has one, el
 the share of frames Valid outside the fault's window. The target is 0 wrong and 0 stale Valid
 frames on every row, and at least 95 % Valid on every clean clip.
 
-Deterministic apart from the two real-time rows. Prints a markdown table (`--markdown FILE`
-writes it, with the command and the date, for docs/state_machine.md); `--json FILE` keeps
-every row. About 10 minutes on 2 idle cores (`--quick`: under 2).
+Deterministic apart from the two real-time rows (and, on a loaded machine, a rare read time-out
+in the simulator's fast rows: the driver's read deadline is on the wall clock). Prints a
+markdown table (`--markdown FILE` writes it, with the command and the date, for
+docs/state_machine.md); `--json FILE` keeps every row. The whole matrix took 367 s of CPU
+(11 minutes with the load at 9 from other processes, 2 cores); `--quick` well under 2 minutes
+of CPU.
 
 Run: ``python -m bench.bench_faults [--quick] [--json FILE] [--markdown FILE] [--no-sim]``.
 Real clips: Drazan, Hullfish & Baxter (2019), PeerJ 7:e7120.

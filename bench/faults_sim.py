@@ -16,7 +16,10 @@ Fast rows (stream time base, as fast as the loop goes, no watchdog): each of the
 faults (`sim_devices.usb_probe.FAULTS`, every `fault_every`-th frame while on) and each
 `ImageFaults` mode, switched on for `WINDOW_S` from `ONSET_S`; and the exoskeleton's heartbeat
 stopping for `EXO_SILENT_S` on a quiet bus. A frame's age there is its bridge time minus the
-time its image shows (the fast bridge's only clock).
+time its image shows (the fast bridge's only clock). They are deterministic but for the
+driver's read deadline, which is on the wall clock: on a loaded machine a read that resyncs
+after a corrupt frame can time out (seen once in two runs: one frame fewer in the corrupt row,
+the same detection, recovery, wrong and stale counts).
 
 Real-time rows (wall time base, the bridge paced at 63 Hz, the loop's default watchdog, as
 `sonojoint run --realtime` runs):
