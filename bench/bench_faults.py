@@ -23,7 +23,7 @@ flagged not Valid) and to recovery (from the first frame after it to the first V
 run's over the same frames), or from the simulated participant's true angle minus the clean
 run's such frames (simulator), or sent while the exoskeleton had been silent for longer than
 its timeout and one frame period (its two rows); **stale Valid**: Valid frames whose image was
-older than the age bound (`LoopConfig.max_image_age_s` when the loop has one, else 2/63 s);
+older than the age bound (`LoopConfig.max_age_s`, 2 frame periods);
 the share of frames Valid outside the fault's window. The target is 0 wrong and 0 stale Valid
 frames on every row, and at least 95 % Valid on every clean clip.
 

@@ -32,11 +32,9 @@ class Sent:
 
 
 def age_bound_s(config: object) -> tuple[float, str]:
-    """The loop's image age bound, and where it came from.
-
-    The runtime loop is getting one (`LoopConfig.max_image_age_s`, about 2 frame periods);
-    until it has it, the bench uses 2 / 63 s and says so."""
-    for name in ("max_image_age_s", "image_age_limit_s", "max_age_s"):
+    """The loop's image age bound (`LoopConfig.max_age_s`, 2 frame periods), and where it came
+    from; 2 / 63 s, said so, for a configuration without one."""
+    for name in ("max_age_s",):
         value = getattr(config, name, None)
         if isinstance(value, int | float) and math.isfinite(value) and value > 0:
             return float(value), f"LoopConfig.{name}"
