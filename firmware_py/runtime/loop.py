@@ -2,9 +2,10 @@
 
 Per iteration: read a frame (timeout: one frame period), estimate (`Estimator.observe`: track
 with the health checks, features, predict), measure health, update the state machine, send the
-fault frames the transition calls for, send the angle frame (Valid only in RUNNING), then
-`link.poll()` (reads the exoskeleton's heartbeat, sends ours at 10 Hz: a loop that hangs stops
-its heartbeat), and last the frame's drift control (`Estimator.settle`: keyframe registration),
+fault frames the transition calls for, send the angle frame (Valid only in RUNNING), with
+`link.poll()` before the decision and after the send (it reads the exoskeleton's heartbeat, so
+its timeout is judged on this frame, and sends ours at 10 Hz: a loop that hangs stops its
+heartbeat), and last the frame's drift control (`Estimator.settle`: keyframe registration),
 which the next frame tracks from but this frame's angle need not wait for. When no frame comes,
 the iteration still runs, on the read's timeout: that is how stale frames are noticed, and the
 heartbeat keeps going.
@@ -24,6 +25,7 @@ machine through `CanLink.status` on the next iteration.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -388,7 +390,7 @@ class RuntimeLoop:
             )
             if stale:
                 self._interrupted = True
-            health = Health(frame=False, stale=stale, **self._link_health())
+            health = Health(frame=False, stale=stale)
             out_of_range = False
         elif frame.pixels.shape != self._shape:
             return self._geometry_changed(frame, work_start)
@@ -444,7 +446,6 @@ class RuntimeLoop:
                 holding=holding,
                 unverified=reverified is False,
                 out_of_range=out_of_range,
-                **self._link_health(),
             )
             self._update_angle(angle)
             if _image_condition(health):
@@ -454,6 +455,11 @@ class RuntimeLoop:
                 # is far from the last one and looks like a replay of some older frame).
                 self.content.forget()
         with self._lock:
+            # What the bus says now, not at the end of the last iteration: the exoskeleton's
+            # heartbeat timeout is judged on this very frame (a poll sends our heartbeat only
+            # when it is due, so polling twice an iteration changes nothing else).
+            self._heartbeat()
+            health = dataclasses.replace(health, **self._link_health())
             transition = self.sm.update(health)
             self._note(transition)
             self._send_pending()

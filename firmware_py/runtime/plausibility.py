@@ -15,7 +15,10 @@ model's calibration and the frames just before it:
     best an older frame is as close as the previous one (a still wrist), never far closer.
     The measure is the mean absolute grey-level difference on a strided grid of pixels (no
     averaging, so that noise is kept): replay when the closest older frame is under
-    `replay_ratio` times the previous frame's difference.
+    `replay_ratio` times the previous frame's difference. An exact re-send, or one re-encoded
+    frame by frame (MJPG), measures 0; re-encoded with inter-frame prediction (mp4v) the
+    replayed frames are no closer to their originals than to each other, and only the jump at
+    the replay's start shows it (loop.py, the hold after a jump).
 - **low quality**: the estimate's `Quality` (quality.py) under `min_quality`: an acoustic
   shadow, lost contact, points far outside what calibration saw.
 - **implausible angle**: a change of the estimate faster than `max_rate_deg_s` from the last
@@ -55,7 +58,7 @@ class PlausibilityConfig:
     jump_hold_s: float = 2.0  # Valid stays off this long after a jump (loop.py, `_implausible`)
     min_look: float = 0.5  # correlation with the closest keyframe (row means removed)
     replay_window_s: float = 3.0  # how far back a replay is looked for
-    replay_ratio: float = 0.25  # closest older frame / previous frame difference under this
+    replay_ratio: float = 0.05  # closest older frame / previous frame difference under this
     replay_min_gap_frames: int = 3  # older frames start this many frames back
 
 

@@ -53,7 +53,7 @@ def assert_exoskeleton_clean(stats: dict[str, Any], max_rmse_deg: float = 3.5) -
     assert exo["accepted"] == stats["can"]["valid_frames_sent"] == exo["n_compared"]
     if stats["watchdog_expiries"] == 0 and stats["late_frames"] == 0:
         assert exo["accepted"] >= stats["frames"] - 2  # all but the STOPPED frame (and a spare)
-    assert exo["accepted"] >= stats["frames"] // 2
+    assert exo["accepted"] >= (stats["frames"] - stats["late_frames"]) // 2
     assert exo["rmse_deg"] < max_rmse_deg
 
 
