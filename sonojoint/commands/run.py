@@ -297,6 +297,9 @@ def run(args: argparse.Namespace) -> int:
         f"max {age['max']:.1f} ms, bound {age['bound']:.1f} ms; {summary['late_skipped']} late "
         f"frames skipped, {summary['source_health']['skipped']} skipped by the driver"
     )
+    lost = {k: v for k, v in summary["source_health"].items() if k != "samples" and v}
+    if lost:  # every loss said, with its counter's name (hal/device.py HealthCounters)
+        print("probe: " + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in lost.items()))
     if log is not None:
         if log.error is not None:
             print(f"warning: {log.error}; {log.lost_rows} iterations not logged")
