@@ -89,6 +89,7 @@ class ImageContent:
         n = max(round(config.replay_window_s / period_s), config.replay_min_gap_frames + 1)
         self._ring = np.zeros((n, *grid_shape), dtype=np.int16)
         self._count = 0  # grids stored (the ring holds min(count, n) of them)
+        self._match_age: int | None = None  # how far back the last frame's near copy was
         self._scratch = np.zeros_like(self._ring)
         self.look = math.nan  # the last frame's, for reports
         self.replay_ratio = math.nan
@@ -114,10 +115,12 @@ class ImageContent:
         n = len(self._ring)
         stored = min(self._count, n)
         if stored <= c.replay_min_gap_frames or self._ring.shape[1:] != grid.shape:
+            self._match_age = None
             return False
         previous = self._ring[(self._count - 1) % n]
         previous_diff = float(np.mean(np.abs(grid - previous)))
         if previous_diff <= 0:
+            self._match_age = None
             return False  # the same image twice: the frozen check's case, not a replay
         # Every stored slot at once (no gather), then the recent ones masked out: the frames
         # less than `replay_min_gap_frames` back are the previous frame's neighbours.
@@ -126,10 +129,21 @@ class ImageContent:
         per_frame = diff.reshape(stored, -1).mean(axis=1)
         recent = (self._count - np.arange(1, c.replay_min_gap_frames)) % n
         per_frame[recent[recent < stored]] = np.inf
-        closest = float(per_frame.min())
-        self.replay_ratio = closest / previous_diff
-        return self.replay_ratio < c.replay_ratio
+        slot = int(np.argmin(per_frame))
+        self.replay_ratio = float(per_frame[slot]) / previous_diff
+        if self.replay_ratio >= c.replay_ratio:
+            self._match_age = None
+            return False
+        # A replay is a run: this frame and the one before it both near copies, of frames the
+        # same distance back (a frame later now). One frame alone can be a coincidence (the
+        # simulator's noise comes from a bank, and a posture seen seconds before can repeat
+        # nearly exactly); the jump test covers a replay's first frame.
+        age = (self._count - slot - 1) % n + 1
+        run = self._match_age is not None and abs(age - self._match_age) <= 1
+        self._match_age = age
+        return run
 
     def forget(self) -> None:
         """After a gap or a bad frame: the frames before it are no reference for "previous"."""
         self._count = 0
+        self._match_age = None

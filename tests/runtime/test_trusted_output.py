@@ -54,7 +54,7 @@ def clean_run(rig_factory: Callable[..., Rig], seconds: float) -> dict[int, floa
         ("blank", {ErrorCode.IMAGE_BLANK_OR_FROZEN}),
         ("shadow", {ErrorCode.IMAGE_UNEXPECTED, ErrorCode.LOW_QUALITY, ErrorCode.TOO_FEW_POINTS}),
         ("mirrored", {ErrorCode.IMAGE_UNEXPECTED}),
-        ("replay", {ErrorCode.IMAGE_UNEXPECTED}),
+        ("replay", {ErrorCode.IMAGE_UNEXPECTED, ErrorCode.ANGLE_IMPLAUSIBLE}),
     ],
 )
 def test_image_fault_sends_no_wrong_valid_angle(
