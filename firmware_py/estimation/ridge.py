@@ -82,6 +82,19 @@ _DOWNDATE_KEYS: dict[DowndateForm, str] = {
     "complement": "downdate_basis",
     "inverse_factor": "downdate_inverse_factor",
 }
+# Each stored array's kinds (numpy dtype.kind: real numbers, bool, text) and dimensions, so that
+# a damaged or hand-made file is refused by name instead of cast (a string array cast to bool
+# reads as all True) or failing later, when a point is lost and the downdate first runs.
+_REAL = "fiu"
+_ARRAY_LAYOUT: dict[str, tuple[str, int]] = {
+    "lam": (_REAL, 0), "feature_mean": (_REAL, 1), "feature_std": (_REAL, 1),
+    "angle_mean_deg": (_REAL, 0), "angle_std_deg": (_REAL, 0), "weights_z": (_REAL, 1),
+    "weights_raw": (_REAL, 1), "intercept_deg": (_REAL, 0), "constant": ("b", 1),
+    "kept": ("b", 1), "solver": ("U", 0), "cv_lambdas": (_REAL, 1),
+    "cv_gcv_mse_deg2": (_REAL, 1), "cv_criterion": ("U", 0), "cv_loo_mse_deg2": (_REAL, 1),
+    "cv_block_mse_deg2": (_REAL, 1), "cv_stride": ("iu", 0), "downdate_basis": (_REAL, 2),
+    "downdate_inverse_factor": (_REAL, 2), "downdate_weights_z": (_REAL, 1),
+}  # fmt: skip
 # A column whose standard deviation is below this fraction of its mean is constant: its
 # z-score would be rounding noise blown up to unit variance, so it gets weight 0 instead.
 _CONSTANT_RTOL = 1e-12
@@ -145,14 +158,13 @@ class RidgeModel:
             object.__setattr__(self, name, arr)
         if self.downdate_basis is not None:
             basis = _readonly(self.downdate_basis, np.float64)
-            if basis.ndim != 2 or basis.shape[0] != p[0] or self.downdate_weights_z is None:
+            full = self.downdate_weights_z
+            if basis.ndim != 2 or basis.shape[0] != p[0] or full is None or np.shape(full) != p:
                 raise RidgeInputError("downdate needs a features x r basis and the full weights")
             if self.downdate_form not in ("complement", "inverse_factor"):
                 raise RidgeInputError(f"unknown downdate form {self.downdate_form!r}")
             object.__setattr__(self, "downdate_basis", basis)
-            object.__setattr__(
-                self, "downdate_weights_z", _readonly(self.downdate_weights_z, np.float64)
-            )
+            object.__setattr__(self, "downdate_weights_z", _readonly(full, np.float64))
         if not (self.lam > 0 and np.all(self.feature_std > 0) and self.angle_std_deg > 0):
             raise RidgeInputError("lambda and all standard deviations must be positive")
         w_raw = self.angle_std_deg * self.weights_z / self.feature_std
@@ -259,6 +271,16 @@ class RidgeModel:
         The stored raw weights and intercept are checked against the ones derived from the
         z-space weights, so a damaged or hand-edited file fails here rather than at run time.
         """
+        for name, (kinds, ndim) in _ARRAY_LAYOUT.items():
+            if name not in arrays:
+                continue
+            array = np.asarray(arrays[name])
+            if array.dtype.kind not in kinds or array.ndim != ndim:
+                raise RidgeInputError(f"model array {name!r} is {array.ndim}-d {array.dtype}")
+            # The cross-validation curve is a record (a lambda can score inf); the rest estimates.
+            estimates = array.dtype.kind == "f" and not name.startswith("cv_")
+            if estimates and not np.isfinite(array).all():
+                raise RidgeInputError(f"model array {name!r} holds NaN or infinite values")
         try:
             solver = str(arrays["solver"])
             inverse = _DOWNDATE_KEYS["inverse_factor"] in arrays
