@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
@@ -19,8 +20,9 @@ from firmware_py.calibration.model_store import (
     default_store_root,
 )
 from firmware_py.calibration.training import train
-from firmware_py.estimation.model_file import ModelFileError, SavedModel
+from firmware_py.estimation.model_file import ModelFileError, SavedModel, _digest
 from hal.types import Frame
+from sonojoint.cli import main
 
 from .synthetic_trials import PERIOD_S, SIZE, trial
 from .test_training import CONFIG
@@ -257,3 +259,55 @@ def test_default_root_follows_sonojoint_home(
     assert default_store_root() == tmp_path and ModelStore().root == tmp_path
     monkeypatch.delenv("SONOJOINT_HOME")
     assert default_store_root() == Path.home() / ".local" / "share" / "sonojoint"
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "reason"),
+    [
+        ("probe", ["depth_mm", 40.0], "metadata probe is not an object"),
+        ("probe", {**PROBE, "depth_mm": "40"}, "probe setting depth_mm is '40'"),
+        ("geometry", {**GEOMETRY, "mm_per_px_x": "0.08"}, "geometry mm_per_px_x is '0.08'"),
+        ("geometry", {**GEOMETRY, "width_px": 12.5}, "geometry width_px is 12.5"),
+        ("geometry", {**GEOMETRY, "roi": [0, 0, 8, 8]}, "geometry roi is [0, 0, 8, 8]"),
+        ("training", {"stream": [1.5]}, "metadata training stream is not an object"),
+        ("participant_id", 7, "metadata participant_id is 7"),
+    ],
+)
+def test_store_metadata_of_the_wrong_type_is_the_models_problem_not_a_traceback(
+    key: str,
+    value: object,
+    reason: str,
+    model: SavedModel,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """A header edited (or written by another tool) with a valid checksum: `models` listed it
+    by formatting a probe setting as a number, `run` compared it, each with Python's error."""
+    models = store(tmp_path)
+    entry = models.save(model, metadata())
+    with np.load(entry.path, allow_pickle=False) as archive:
+        arrays = {name: archive[name] for name in archive.files if name != "header"}
+    header = _header(entry.path)
+    del header["sha256"]
+    header["metadata"][key] = value
+    header["sha256"] = _digest(arrays, header)
+    _rewrite(entry.path, header=np.frombuffer(json.dumps(header).encode(), np.uint8))
+    (listed,) = models.list()
+    assert listed.problem is not None and reason in listed.problem
+    with pytest.raises(ModelFileError, match=re.escape(reason)):
+        models.load(entry.id)
+    assert main(["models", "--store", str(tmp_path)]) == 0
+    assert f"unreadable: {entry.path}: {reason}" in capsys.readouterr().out
+    assert main(["run", "--model", entry.id, "--store", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"sonojoint run: error: {entry.path}: {reason}")
+
+
+def test_a_header_nested_past_the_stack_is_a_corrupted_header(
+    model: SavedModel, tmp_path: Path
+) -> None:
+    models = store(tmp_path)
+    entry = models.save(model, metadata())
+    _rewrite(entry.path, header=np.frombuffer(b"[" * 100_000, np.uint8))
+    with pytest.raises(ModelFileError, match="corrupted header"):
+        models.load(entry.id)

@@ -199,7 +199,48 @@ def check_live(model: SavedModel, live: LiveProbe, name: str = "the model") -> N
 
 
 def _number(value: object) -> float | None:
-    return float(value) if isinstance(value, int | float) and _is_number(value) else None
+    """A finite number as a float; None for anything else (a listing shows "-")."""
+    if isinstance(value, int | float) and _is_number(value) and math.isfinite(value):
+        return float(value)
+    return None
+
+
+def metadata_problem(metadata: object) -> str | None:
+    """What is wrong with a model's store metadata (docs/models.md), or None.
+
+    Only what the listing and the live-probe check read, and only where present (older files
+    have less): without this, a damaged or hand-edited header would fail in the middle of a
+    comparison or a table with Python's message.
+    """
+    if not isinstance(metadata, dict):
+        return "metadata is not an object"
+    for key in ("probe", "geometry", "training"):
+        if metadata.get(key) is not None and not isinstance(metadata[key], dict):
+            return f"metadata {key} is not an object"
+    for key in ("participant_id", "created_utc"):
+        if key in metadata and not isinstance(metadata[key], str):
+            return f"metadata {key} is {metadata[key]!r}, not text"
+    for name, value in (metadata.get("probe") or {}).items():
+        if not _is_number(value) or not math.isfinite(value):
+            return f"probe setting {name} is {value!r}, not a number"
+    geometry = metadata.get("geometry") or {}
+    for name in ("height_px", "width_px"):
+        value = geometry.get(name)
+        if name in geometry and not (isinstance(value, int) and _is_number(value) and value > 0):
+            return f"geometry {name} is {value!r}, not a whole number of pixels"
+    for name in ("mm_per_px_x", "mm_per_px_y"):
+        value = geometry.get(name)
+        if value is not None and not (_is_number(value) and 0 < value < math.inf):
+            return f"geometry {name} is {value!r}, not a size > 0"
+    roi = geometry.get("roi")
+    if roi is not None and not (
+        isinstance(roi, dict) and all(isinstance(v, int) and _is_number(v) for v in roi.values())
+    ):
+        return f"geometry roi is {roi!r}, not whole pixels"
+    training = metadata.get("training") or {}
+    if training.get("stream") is not None and not isinstance(training["stream"], dict):
+        return "metadata training stream is not an object"
+    return None
 
 
 def _entry(path: Path) -> ModelEntry:
@@ -207,6 +248,9 @@ def _entry(path: Path) -> ModelEntry:
         header = read_header(path)
     except ModelFileError as err:
         return ModelEntry(path.stem, path, path.parent.name, "", problem=str(err))
+    problem = metadata_problem(header.get("metadata") or {})
+    if problem is not None:
+        return ModelEntry(path.stem, path, path.parent.name, "", problem=f"{path}: {problem}")
     meta: dict[str, Any] = dict(header.get("metadata") or {})
     training = meta.get("training") or {}
     stream = training.get("stream") or {}
@@ -369,6 +413,9 @@ class ModelStore:
         """The model `ref` names, verified (checksum, version); checked against `live`."""
         path = self.resolve(ref)
         model = load_model(path)
+        problem = metadata_problem(model.metadata)
+        if problem is not None:
+            raise ModelFileError(f"{path}: {problem}")
         if live is not None:
             check_live(model, live, f"model {path.stem}")
         return model

@@ -383,7 +383,9 @@ def _complete_rows(path: Path, header: str, n_columns: int) -> list[list[str]]:
             cells = raw.decode("ascii").split(",")
             if len(cells) != n_columns:
                 break
-            [float(c) for c in cells]  # every cell is a number; a torn or zeroed line is not
+            # Every cell is a finite number; a torn or zeroed line is not (nor "nan", "inf").
+            if not all(math.isfinite(float(c)) for c in cells):
+                break
         except (UnicodeDecodeError, ValueError):
             break
         rows.append(cells)
@@ -464,12 +466,31 @@ class SessionData:
         return [t for t in self.trials if t.status == "complete"]
 
 
+def _is_number(value: object) -> bool:
+    """A finite JSON number (not true or false)."""
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _whole(value: object, what: str) -> int:
+    """A whole number >= 0, as the writer stores counts, sizes and host nanoseconds."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"{what} is {value!r}, not a whole number >= 0")
+    return value
+
+
+def _size(value: object, what: str) -> float:
+    """A finite number > 0 (a period, a pixel size)."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < math.inf:
+        raise ValueError(f"{what} is {value!r}, not a number > 0")
+    return float(value)
+
+
 def _read_json(path: Path) -> dict[str, Any]:
     try:
         doc = json.loads(path.read_text())
     except FileNotFoundError:
         raise SessionFileError(f"{path.parent}: not a session folder (no {path.name})") from None
-    except (OSError, ValueError) as err:
+    except (OSError, ValueError, RecursionError) as err:  # RecursionError: nested past the stack
         raise SessionFileError(f"{path}: cannot read ({err})") from err
     if not isinstance(doc, dict):
         raise SessionFileError(f"{path}: not a session file")
@@ -502,14 +523,35 @@ def _read_trial(folder: Path) -> TrialRecording:
     doc = _read_json(folder / "trial.json")
     try:
         t = doc["target"]
+        if not isinstance(t, dict):
+            raise TypeError("target is not an object")
+        amplitudes = np.asarray(t["cycle_amplitudes_deg"], dtype=np.float64)
+        if amplitudes.ndim != 1 or not len(amplitudes) or not np.isfinite(amplitudes).all():
+            raise ValueError("target cycle_amplitudes_deg is not a list of numbers")
         target = TrialTarget(
-            int(doc["index"]), np.asarray(t["cycle_amplitudes_deg"], dtype=np.float64),
-            float(t["period_s"]), int(t["drop_first"]), int(t["drop_last"]),
-        )  # fmt: skip
+            _whole(doc["index"], "index"),
+            amplitudes,
+            _size(t["period_s"], "target period_s"),
+            _whole(t["drop_first"], "target drop_first"),
+            _whole(t["drop_last"], "target drop_last"),
+        )
         status = str(doc["status"])
         start_ns = doc["start_host_ns"]
-        h, w = int(doc["height_px"] or 0), int(doc["width_px"] or 0)
-    except (KeyError, TypeError, ValueError) as err:
+        if start_ns is not None:
+            start_ns = _whole(start_ns, "start_host_ns")
+        h, w = (_whole(doc[k] or 0, k) for k in ("height_px", "width_px"))
+        mm = tuple(
+            math.nan if doc.get(k) is None else _size(doc[k], k)
+            for k in ("mm_per_px_x", "mm_per_px_y")
+        )
+        settings = doc.get("settings") or {}
+        if not isinstance(settings, dict) or not all(_is_number(v) for v in settings.values()):
+            raise ValueError("settings is not an object of numbers")
+        recording = _whole(doc.get("recording", 0), "recording")
+        name = doc.get("name") or folder.name
+        if not isinstance(name, str):
+            raise TypeError(f"name is {name!r}")
+    except (KeyError, TypeError, ValueError, OverflowError) as err:
         raise SessionFileError(f"{folder / 'trial.json'}: malformed ({err})") from err
     if status not in END_STATUSES:
         status = "incomplete"  # never ended: the recording process died mid-trial
@@ -524,7 +566,7 @@ def _read_trial(folder: Path) -> TrialRecording:
     angles = _complete_rows(folder / "goniometer.csv", ANGLES_HEADER, 8)
     f = np.asarray(frames, dtype=np.float64).reshape(-1, 4)
     a = np.asarray(angles, dtype=np.float64).reshape(-1, 8)
-    start_s = float(start_ns) * 1e-9 if start_ns is not None else 0.0
+    start_s = start_ns * 1e-9 if start_ns is not None else 0.0
     frame_t = _to_host_s(f[:, 2], f[:, 3] * 1e-9) - start_s
     angle_t = _to_host_s(a[:, 1], a[:, 2] * 1e-9) - start_s
     if len(angle_t) >= 2:
@@ -533,12 +575,11 @@ def _read_trial(folder: Path) -> TrialRecording:
         inside = np.zeros(len(frame_t), dtype=bool)
     t_s = frame_t[inside]
     angle_deg = np.interp(t_s, angle_t, a[:, 3]) if len(t_s) else np.zeros(0)
-    mm = (float(doc.get("mm_per_px_x") or math.nan), float(doc.get("mm_per_px_y") or math.nan))
     return TrialRecording(
-        name=str(doc.get("name") or folder.name), index=target.index,
-        recording=int(doc.get("recording", 0)), status=status, folder=folder,
+        name=name, index=target.index,
+        recording=recording, status=status, folder=folder,
         start_host_s=start_s, target=target,
-        shape=(h, w), mm_per_px=mm, settings=dict(doc.get("settings") or {}),
+        shape=(h, w), mm_per_px=(mm[0], mm[1]), settings=dict(settings),
         t_s=t_s, angle_deg=angle_deg, target_deg=target.target_deg(t_s),
         frame_rows=np.flatnonzero(inside).astype(np.int64),
         frame_seq=f[inside, 1].astype(np.int64),

@@ -62,7 +62,10 @@ def export_trial(trial: TrialRecording, outdir: Path, session_start_s: float) ->
     """
     if trial.n_frames < 2:
         raise InputError(f"{trial.folder}: {trial.name} has {trial.n_frames} usable frames")
-    fps = float(1.0 / np.median(np.diff(trial.t_s)))
+    step_s = float(np.median(np.diff(trial.t_s)))
+    if not step_s > 0:  # a damaged frames.csv: repeated or backward times
+        raise InputError(f"{trial.folder}: {trial.name}'s frame times do not increase")
+    fps = 1.0 / step_s
     video = outdir / f"{_stem(trial)}{SUFFIX}"
     offset = trial.start_host_s - session_start_s
     columns = zip(trial.t_s, trial.angle_deg, trial.target_deg, strict=True)

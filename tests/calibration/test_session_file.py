@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -175,3 +176,55 @@ def test_damaged_metadata_or_pixels_are_a_reason_or_an_empty_trial(tmp_path: Pat
     (root / "session.json").write_text(json.dumps(doc))
     with pytest.raises(SessionFileError, match="metadata is not a JSON object"):
         open_session(root)
+    (root / "session.json").write_text("[" * 100_000)  # nested past Python's stack
+    with pytest.raises(SessionFileError, match="cannot read"):
+        open_session(root)
+
+
+def _target(**changes: object) -> dict[str, object]:
+    return {"cycle_amplitudes_deg": [20.0], "period_s": 2.0, "drop_first": 1, "drop_last": 1,
+            **changes}  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "expected"),
+    [
+        ("recording", None, "recording is None"),
+        ("start_host_ns", "x", "start_host_ns is 'x'"),
+        ("height_px", -6, "height_px is -6"),
+        ("mm_per_px_x", "0.2", "mm_per_px_x is '0.2'"),
+        ("settings", [1], "settings is not an object"),
+        ("name", 7, "name is 7"),
+        ("target", _target(cycle_amplitudes_deg=[]), "cycle_amplitudes_deg"),
+        ("target", _target(period_s=0), "period_s is 0"),
+        ("index", 1e308, "index is 1e+308"),
+    ],
+)
+def test_a_damaged_trial_json_is_a_reason(
+    key: str, value: object, expected: str, tmp_path: Path
+) -> None:
+    root = tmp_path / "s"
+    with SessionWriter(root, metadata()) as writer:
+        writer.begin_trial(0, target(), start_host_ns=OFFSET_NS)
+        write(writer, 0.5)
+        writer.end_trial("complete")
+    path = root / "trial-000" / "trial.json"
+    doc = json.loads(path.read_text())
+    doc[key] = value
+    path.write_text(json.dumps(doc))
+    with pytest.raises(SessionFileError, match=re.escape(expected)):
+        open_session(root)
+
+
+def test_rows_with_numbers_that_are_not_finite_end_the_complete_rows(tmp_path: Path) -> None:
+    root = tmp_path / "s"
+    with SessionWriter(root, metadata()) as writer:
+        writer.begin_trial(0, target(), start_host_ns=OFFSET_NS)
+        write(writer, 1.0)
+        writer.end_trial("complete")
+    frames_csv = root / "trial-000" / "frames.csv"
+    lines = frames_csv.read_text().splitlines()
+    lines[11] = ",".join([*lines[11].split(",")[:2], "nan", lines[11].split(",")[3]])
+    frames_csv.write_text("\n".join(lines) + "\n")
+    (trial,) = open_session(root).trials
+    assert trial.frame_rows.max() < 10 and np.isfinite(trial.t_s).all()
