@@ -15,7 +15,7 @@ from pathlib import Path
 
 import cv2
 
-from hal.atomic_file import replaced_atomically
+from hal.atomic_file import parse_temporary, remove_stale_temporaries, replaced_atomically
 from hal.errors import InputError
 from hal.types import GreyImage
 from hal.video import opencv_name
@@ -27,9 +27,20 @@ def clip_inputs(video: Path) -> list[Path]:
 
 
 def check_no_clips(outdir: Path, video_suffix: str) -> None:
-    """Refuse an OUTDIR that holds clips (or a killed run's hidden temporaries) already."""
+    """Refuse an OUTDIR that holds clips already, or that another run is writing clips into.
+
+    A killed run's temporaries are removed first (hal.atomic_file: only those whose writer is
+    certainly gone); a live run's stay, and are a reason to refuse.
+    """
     if not outdir.is_dir():
         return
+    remove_stale_temporaries(outdir)
+    live = [t for p in sorted(outdir.iterdir()) if (t := parse_temporary(p)) is not None]
+    if live:
+        raise InputError(
+            f"OUTDIR {outdir}: a clip is being written there ({live[0].path.name}, by process "
+            f"{live[0].pid}); give another folder, or remove it if no sonojoint run writes there"
+        )
     found = sorted(
         p.name
         for p in outdir.iterdir()

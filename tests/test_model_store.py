@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from firmware_py.calibration.model_store import (
+    SUFFIX,
     LiveProbe,
     ModelMismatchError,
     ModelStore,
@@ -24,6 +25,7 @@ from firmware_py.estimation.model_file import ModelFileError, SavedModel, _diges
 from hal.types import Frame
 from sonojoint.cli import main
 
+from .killed_writer import ATOMIC_WRITE, killed_mid_write
 from .synthetic_trials import PERIOD_S, SIZE, trial
 from .test_training import CONFIG
 
@@ -259,6 +261,20 @@ def test_default_root_follows_sonojoint_home(
     assert default_store_root() == tmp_path and ModelStore().root == tmp_path
     monkeypatch.delenv("SONOJOINT_HOME")
     assert default_store_root() == Path.home() / ".local" / "share" / "sonojoint"
+
+
+def test_a_save_killed_mid_write_leaves_a_temporary_the_next_save_removes(
+    model: SavedModel, tmp_path: Path
+) -> None:
+    models = store(tmp_path)
+    folder = models.models_dir / "p01"
+    folder.mkdir(parents=True)
+    # What ModelStore.save writes first: a hidden model beside the final names (as any
+    # hal.atomic_file write of it; the kill lands before its rename).
+    _, left = killed_mid_write(ATOMIC_WRITE, str(folder / f"new{SUFFIX}"))
+    assert Path(left).exists() and models.list() == []  # hidden: never listed
+    entry = models.save(model, metadata())
+    assert sorted(p.name for p in folder.iterdir()) == [entry.path.name]
 
 
 @pytest.mark.parametrize(

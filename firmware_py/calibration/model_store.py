@@ -20,7 +20,6 @@ import dataclasses
 import math
 import os
 import re
-import tempfile
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -35,6 +34,7 @@ from firmware_py.estimation.model_file import (
     read_header,
     save_model,
 )
+from hal.atomic_file import new_temporary, remove_stale_temporaries
 from hal.errors import SonojointError
 from hal.types import Frame
 
@@ -334,10 +334,10 @@ class ModelStore:
         folder.mkdir(parents=True, exist_ok=True)
         # Written under a hidden name first (save_model is atomic on its own), then linked to
         # its final name: the sha in the name is the file's own checksum, and os.link fails
-        # rather than replace a file that is already there.
-        fd, pending_name = tempfile.mkstemp(prefix=".pending-", suffix=SUFFIX, dir=folder)
-        os.close(fd)
-        pending = Path(pending_name)
+        # rather than replace a file that is already there. The hidden name is a temporary of
+        # hal.atomic_file's rule, so that a killed save's is recognised, and removed here.
+        remove_stale_temporaries(folder)
+        pending = new_temporary(folder / f"new{SUFFIX}")
         try:
             save_model(pending, stamped)
             sha = str(read_header(pending)["sha256"])

@@ -12,11 +12,14 @@ alone):
 Why it survives a kill -9 or a power cut: samples are buffered for about a second (`chunk_s`)
 and then appended, pixels first, each file fsynced before the next is touched, so a row of
 frames.csv never points at pixels that are not on disk. The JSON files are only ever replaced
-whole (temporary file, fsync, rename, fsync of the folder). What a crash costs is the chunk in
-flight: the reader takes the complete lines of each CSV up to the first one that does not parse
-(a torn last line), and as many frames as both frames.csv and frames.bin hold. A trial whose
-trial.json still says "recording" reads back as "incomplete", a session whose session.json was
-never closed as `complete == False`.
+whole (temporary file, fsync, rename, fsync of the folder); a kill between leaves the
+temporary, which the reader removes once its writer is certainly gone (hal.atomic_file). What
+a crash costs is the chunk in flight: the reader takes the complete lines of each CSV up to the
+first one that does not parse (a torn last line, or a cell that is not a finite number), and as
+many frames as both frames.csv and frames.bin hold. A trial whose trial.json still says
+"recording" reads back as "incomplete", a session whose session.json was never closed as
+`complete == False`. A trial.json whose values are not of the types the writer stores is
+refused with the reason (`SessionFileError`).
 
 Times: `host_time_ns` is the host clock that stamped each sample as it arrived (the clock the
 guided protocol runs on); `device_time_s` each device's own clock. The reader maps both device
@@ -42,7 +45,7 @@ from typing import IO, Any, Self
 import numpy as np
 import numpy.typing as npt
 
-from hal.atomic_file import fsync_folder, replaced_atomically
+from hal.atomic_file import fsync_folder, remove_stale_temporaries, replaced_atomically
 from hal.calibration import GoniometerCalibration
 from hal.clock import ClockAligner
 from hal.errors import InputError
@@ -498,9 +501,14 @@ def _read_json(path: Path) -> dict[str, Any]:
 
 
 def open_session(path: Path | str) -> SessionData:
-    """Read a session folder, complete or cut short by a crash."""
+    """Read a session folder, complete or cut short by a crash.
+
+    A killed writer's temporaries (of session.json or a trial.json, hal.atomic_file) are
+    removed on the way, when their writer is certainly gone.
+    """
     root = Path(path)
     doc = _read_json(root / "session.json")
+    remove_stale_temporaries(root)
     if doc.get("format") != FORMAT:
         raise SessionFileError(f"{root}: not a sonojoint session (format {doc.get('format')!r})")
     version = doc.get("version")
@@ -520,6 +528,7 @@ def open_session(path: Path | str) -> SessionData:
 
 
 def _read_trial(folder: Path) -> TrialRecording:
+    remove_stale_temporaries(folder)
     doc = _read_json(folder / "trial.json")
     try:
         t = doc["target"]

@@ -28,7 +28,9 @@ and the time since the trial began. That is the import format of `sonojoint eval
 Trials that were redone, aborted or cut short by a crash are left out unless --all is given
 (their clips then carry the status in the name, e.g. trial2.incomplete.mkv). OUTDIR must be new
 or hold no clips, and not lie inside SESSION; each clip appears under its names only when
-complete, so an interrupted export leaves only complete clips.
+complete, so an interrupted export leaves only complete clips (a killed one's hidden
+temporaries are removed by the next export into OUTDIR; a folder another export is still
+writing into is refused).
 """
 
 FOURCC = "FFV1"  # lossless, and OpenCV (its bundled FFmpeg) writes and reads it back exactly

@@ -38,7 +38,8 @@ def add_parser(subparsers: Any) -> None:
             "alone); one that already holds .avi or .csv files or hidden .trial* files "
             "from an earlier run is refused, and nothing is written, so two sessions never mix. "
             "Each trial is written under hidden temporary names and renamed when complete: an "
-            "interrupted run leaves only its complete trials."
+            "interrupted run leaves only its complete trials, and the temporaries of a run that "
+            "was killed are removed by the next one (one that is still writing is refused)."
         ),
     )
     p.add_argument("outdir", type=Path, metavar="OUTDIR")

@@ -20,6 +20,8 @@ from firmware_py.calibration.session_file import (
 from hal.calibration import GoniometerCalibration
 from hal.types import AngleSample, Frame
 
+from ..killed_writer import ATOMIC_WRITE, Writer, killed_mid_write
+
 H, W = 6, 8
 FPS = 50.0
 OFFSET_NS = 5_000_000_000  # host clock = device clock + 5 s (+ transport delay)
@@ -179,6 +181,31 @@ def test_damaged_metadata_or_pixels_are_a_reason_or_an_empty_trial(tmp_path: Pat
     (root / "session.json").write_text("[" * 100_000)  # nested past Python's stack
     with pytest.raises(SessionFileError, match="cannot read"):
         open_session(root)
+
+
+def test_reading_a_session_removes_the_temporaries_of_a_killed_writer(tmp_path: Path) -> None:
+    """A kill -9 while session.json or a trial.json was being replaced leaves a hidden
+    temporary beside it; the next reader removes it (its writer is certainly gone)."""
+    root = tmp_path / "s"
+    with SessionWriter(root, metadata()) as writer:
+        writer.begin_trial(0, target(), start_host_ns=OFFSET_NS)
+        write(writer, 1.0)
+        writer.end_trial("complete")
+    before = open_session(root)
+    left = [
+        Path(killed_mid_write(ATOMIC_WRITE, str(path))[1])
+        for path in (root / "session.json", root / "trial-000" / "trial.json")
+    ]
+    assert all(path.exists() for path in left)
+    with Writer(ATOMIC_WRITE, str(root / "trial-000" / "trial.json")) as live:
+        session = open_session(root)
+        assert not any(path.exists() for path in left)
+        assert Path(live.line).exists()  # a writer still at work keeps its temporary
+    assert session.complete and [t.n_frames for t in session.trials] == [before.trials[0].n_frames]
+    open_session(root)
+    assert sorted(p.name for p in (root / "trial-000").iterdir()) == [
+        "frames.bin", "frames.csv", "goniometer.csv", "trial.json"
+    ]  # fmt: skip
 
 
 def _target(**changes: object) -> dict[str, object]:
