@@ -28,7 +28,9 @@ and the time since the trial began. That is the import format of `sonojoint eval
 Trials that were redone, aborted or cut short by a crash are left out unless --all is given
 (their clips then carry the status in the name, e.g. trial2.incomplete.mkv). OUTDIR must be new
 or hold no clips, and not lie inside SESSION; each clip appears under its names only when
-complete, so an interrupted export leaves only complete clips.
+complete, so an interrupted export leaves only complete clips (a killed one's hidden
+temporaries are removed by the next export into OUTDIR; a folder another export is still
+writing into is refused).
 """
 
 FOURCC = "FFV1"  # lossless, and OpenCV (its bundled FFmpeg) writes and reads it back exactly
@@ -62,7 +64,10 @@ def export_trial(trial: TrialRecording, outdir: Path, session_start_s: float) ->
     """
     if trial.n_frames < 2:
         raise InputError(f"{trial.folder}: {trial.name} has {trial.n_frames} usable frames")
-    fps = float(1.0 / np.median(np.diff(trial.t_s)))
+    step_s = float(np.median(np.diff(trial.t_s)))
+    if not step_s > 0:  # a damaged frames.csv: repeated or backward times
+        raise InputError(f"{trial.folder}: {trial.name}'s frame times do not increase")
+    fps = 1.0 / step_s
     video = outdir / f"{_stem(trial)}{SUFFIX}"
     offset = trial.start_host_s - session_start_s
     columns = zip(trial.t_s, trial.angle_deg, trial.target_deg, strict=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,8 @@ from firmware_py.calibration.session_file import (
 )
 from hal.calibration import GoniometerCalibration
 from hal.types import AngleSample, Frame
+
+from ..killed_writer import ATOMIC_WRITE, Writer, killed_mid_write
 
 H, W = 6, 8
 FPS = 50.0
@@ -175,3 +178,80 @@ def test_damaged_metadata_or_pixels_are_a_reason_or_an_empty_trial(tmp_path: Pat
     (root / "session.json").write_text(json.dumps(doc))
     with pytest.raises(SessionFileError, match="metadata is not a JSON object"):
         open_session(root)
+    (root / "session.json").write_text("[" * 100_000)  # nested past Python's stack
+    with pytest.raises(SessionFileError, match="cannot read"):
+        open_session(root)
+
+
+def test_reading_a_session_removes_the_temporaries_of_a_killed_writer(tmp_path: Path) -> None:
+    """A kill -9 while session.json or a trial.json was being replaced leaves a hidden
+    temporary beside it; the next reader removes it (its writer is certainly gone)."""
+    root = tmp_path / "s"
+    with SessionWriter(root, metadata()) as writer:
+        writer.begin_trial(0, target(), start_host_ns=OFFSET_NS)
+        write(writer, 1.0)
+        writer.end_trial("complete")
+    before = open_session(root)
+    left = [
+        Path(killed_mid_write(ATOMIC_WRITE, str(path))[1])
+        for path in (root / "session.json", root / "trial-000" / "trial.json")
+    ]
+    assert all(path.exists() for path in left)
+    with Writer(ATOMIC_WRITE, str(root / "trial-000" / "trial.json")) as live:
+        session = open_session(root)
+        assert not any(path.exists() for path in left)
+        assert Path(live.line).exists()  # a writer still at work keeps its temporary
+    assert session.complete and [t.n_frames for t in session.trials] == [before.trials[0].n_frames]
+    open_session(root)
+    assert sorted(p.name for p in (root / "trial-000").iterdir()) == [
+        "frames.bin", "frames.csv", "goniometer.csv", "trial.json"
+    ]  # fmt: skip
+
+
+def _target(**changes: object) -> dict[str, object]:
+    return {"cycle_amplitudes_deg": [20.0], "period_s": 2.0, "drop_first": 1, "drop_last": 1,
+            **changes}  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "expected"),
+    [
+        ("recording", None, "recording is None"),
+        ("start_host_ns", "x", "start_host_ns is 'x'"),
+        ("height_px", -6, "height_px is -6"),
+        ("mm_per_px_x", "0.2", "mm_per_px_x is '0.2'"),
+        ("settings", [1], "settings is not an object"),
+        ("name", 7, "name is 7"),
+        ("target", _target(cycle_amplitudes_deg=[]), "cycle_amplitudes_deg"),
+        ("target", _target(period_s=0), "period_s is 0"),
+        ("index", 1e308, "index is 1e+308"),
+    ],
+)
+def test_a_damaged_trial_json_is_a_reason(
+    key: str, value: object, expected: str, tmp_path: Path
+) -> None:
+    root = tmp_path / "s"
+    with SessionWriter(root, metadata()) as writer:
+        writer.begin_trial(0, target(), start_host_ns=OFFSET_NS)
+        write(writer, 0.5)
+        writer.end_trial("complete")
+    path = root / "trial-000" / "trial.json"
+    doc = json.loads(path.read_text())
+    doc[key] = value
+    path.write_text(json.dumps(doc))
+    with pytest.raises(SessionFileError, match=re.escape(expected)):
+        open_session(root)
+
+
+def test_rows_with_numbers_that_are_not_finite_end_the_complete_rows(tmp_path: Path) -> None:
+    root = tmp_path / "s"
+    with SessionWriter(root, metadata()) as writer:
+        writer.begin_trial(0, target(), start_host_ns=OFFSET_NS)
+        write(writer, 1.0)
+        writer.end_trial("complete")
+    frames_csv = root / "trial-000" / "frames.csv"
+    lines = frames_csv.read_text().splitlines()
+    lines[11] = ",".join([*lines[11].split(",")[:2], "nan", lines[11].split(",")[3]])
+    frames_csv.write_text("\n".join(lines) + "\n")
+    (trial,) = open_session(root).trials
+    assert trial.frame_rows.max() < 10 and np.isfinite(trial.t_s).all()
