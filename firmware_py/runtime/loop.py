@@ -548,17 +548,21 @@ class RuntimeLoop:
         c = self.config.plausibility
         history = self._trajectory
         jumped = False
+        # Frames come one period apart; their time stamps may not (a recording's clock ticks
+        # in 10 ms, so its steps read 10 and 20 ms in turn): a step shorter than a period is
+        # taken as one period, and only a step of over 1.5 periods (frames lost) is a longer one.
+        period_s = self.config.period_s
         if continuous and math.isfinite(angle) and history:
             t1, a1 = history[-1]
-            dt = self._t_s - t1
-            if dt > 0:
-                jumped = abs(angle - a1) / dt > c.max_rate_deg_s
-                if len(history) == 2 and not jumped:
-                    t0, a0 = history[0]
-                    predicted = a1 + (a1 - a0) * dt / (t1 - t0) if t1 > t0 else a1
-                    jumped = abs(angle - predicted) > c.max_jump_deg
+            dt = max(self._t_s - t1, period_s)
+            jumped = abs(angle - a1) / dt > c.max_rate_deg_s
+            if len(history) == 2 and not jumped and dt <= 1.5 * period_s:
+                a0 = history[0][1]
+                jumped = abs(angle - (2 * a1 - a0)) > c.max_jump_deg
         if jumped or not continuous or not math.isfinite(angle):
             history.clear()
+        elif history and self._t_s - history[-1][0] > 1.5 * period_s:
+            history.clear()  # frames lost: the line through the last two is no prediction
         if math.isfinite(angle) and not jumped:
             history.append((self._t_s, angle))
         if jumped:
