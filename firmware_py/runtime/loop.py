@@ -82,13 +82,6 @@ class LoopConfig:
     state: StateConfig = field(default_factory=StateConfig)
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     plausibility: PlausibilityConfig = field(default_factory=PlausibilityConfig)
-    # The check after an interruption: looser than the start-up's, because a stream's later
-    # postures lie farther from the calibration's keyframes. On real clips (246 re-acquisitions
-    # after freezes) the consistent share fell to 0.27 and the median error rose to 8 px while
-    # the angle stayed within 2.3 deg of the uninterrupted run's (docs/decisions).
-    reverify: RegistrationConfig = field(
-        default_factory=lambda: RegistrationConfig(min_healthy_share=0.25, max_fb_error_px=4.0)
-    )
 
     @property
     def max_age_s(self) -> float:
@@ -517,7 +510,7 @@ class RuntimeLoop:
         """Re-acquire every point on `pixels` and verify each forward-backward (the start-up
         registration's check, registration.py); the estimate from the points found. Passed:
         the interruption is over, and this frame counts towards recovery like any other."""
-        result = reacquire_verified(self.estimator, pixels, self.config.reverify)
+        result = reacquire_verified(self.estimator, pixels, self.config.registration)
         self.stats.reacquisitions += 1
         self.stats.reverify_failures += int(not result.passed)
         self._interrupted = not result.passed

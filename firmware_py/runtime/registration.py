@@ -35,8 +35,12 @@ class RegistrationError(SonojointError):
 
 @dataclass(frozen=True, slots=True)
 class RegistrationConfig:
-    min_healthy_share: float = 0.6  # of the model's kept points, found and consistent
-    max_fb_error_px: float = 1.0  # median forward-backward error of the found points
+    # Start-up and every recovery after an interruption alike (runtime/loop.py). Measured on
+    # the real clips (docs/decisions/trusted-output.md): over 246 re-acquisitions the share fell
+    # to 0.27 and the median error rose to 8 px while the angle stayed within 2.3 deg of an
+    # uninterrupted run's; 60 % and 1 px refused 10 of 22 test clips at start-up.
+    min_healthy_share: float = 0.25  # of the model's kept points, found and consistent
+    max_fb_error_px: float = 4.0  # median forward-backward error of the found points
     fb_point_px: float = 2.0  # a point whose own error is above this is not counted as found
 
 
