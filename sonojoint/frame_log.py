@@ -16,6 +16,7 @@ from types import TracebackType
 from typing import IO, Self
 
 from firmware_py.runtime.loop import Iteration
+from hal.can_wire import State
 from hal.errors import OutputError
 
 FLUSH_ROWS = 63  # about a second of frames
@@ -35,7 +36,8 @@ COLUMNS = (
     "sensor_timeout",
     "out_of_range",
     "state",  # the state the angle frame said
-    "condition",  # the condition that held this iteration ("" for none)
+    "condition",  # the condition this iteration measured ("" for none)
+    "cause",  # what holds DEGRADED or FAULT ("" in the other states), e.g. the watchdog's
     "n_healthy",  # healthy tracked points
     "reverified",  # 1/0: this frame re-acquired and verified the points (passed or not)
     "counter",  # the angle frame's E2E alive counter ("" when none was sent)
@@ -74,6 +76,7 @@ def iteration_row(it: Iteration) -> list[str]:
         "" if report is None else _flag(report.flags.out_of_range),
         it.state.name,
         "" if condition is None else condition.name,
+        it.cause.name if it.state in (State.DEGRADED, State.FAULT) else "",
         "" if estimate is None else str(estimate.n_healthy),
         _flag(it.reverified),
         "" if it.counter is None else str(it.counter),

@@ -110,6 +110,7 @@ class Iteration:
     counter: int | None = None  # the angle frame's E2E alive counter (None: none sent)
     skipped: int = 0  # late frames passed over before this one
     reverified: bool | None = None  # this frame re-acquired and verified the points: passed?
+    cause: wire.ErrorCode = wire.ErrorCode.NO_ERROR  # what holds DEGRADED or FAULT (at the send)
 
 
 @dataclass
@@ -458,7 +459,7 @@ class RuntimeLoop:
             self._send_pending()
             # The state the angle frame carries: the watchdog thread may change it before
             # this iteration's record is made, and the record must say what was sent.
-            sent_state = self.sm.state
+            sent_state, sent_cause = self.sm.state, self.sm.cause
             sent = valid = False
             counter = None
             if frame is not None or health.stale:
@@ -490,7 +491,7 @@ class RuntimeLoop:
         record = Iteration(
             self._iteration, self._t_s, frame, estimate, health, sent_state, transition,
             sent, valid and sent, latency_ms, None if age_s is None else age_s * 1e3,
-            self._last_report if sent else None, counter, self._skipped, reverified,
+            self._last_report if sent else None, counter, self._skipped, reverified, sent_cause,
         )  # fmt: skip
         self._skipped = 0
         self._iteration += 1
@@ -586,7 +587,8 @@ class RuntimeLoop:
         record = Iteration(
             self._iteration, self._t_s, frame, None, health, self.sm.state, transition,
             counter is not None, False, None, None,
-            self._last_report if counter is not None else None, counter, self._skipped,
+            self._last_report if counter is not None else None, counter, self._skipped, None,
+            self.sm.cause,
         )  # fmt: skip
         self._skipped = 0
         self._iteration += 1
