@@ -138,12 +138,12 @@ def test_count_detects_recovers_and_skips_iterations_that_sent_nothing() -> None
     assert count([ok, fault], bound_s=0.05)["detect_iterations"] is None  # never flagged
 
 
-def test_the_age_bound_comes_from_the_loop_when_it_has_one() -> None:
-    bound_s, source = age_bound_s(LoopConfig())
-    if hasattr(LoopConfig(), "max_image_age_s"):
-        assert source == "LoopConfig.max_image_age_s"
-    else:
-        assert (bound_s, source.startswith("2/63 s")) == (FALLBACK_AGE_BOUND_S, True)
+def test_the_age_bound_comes_from_the_loop() -> None:
+    config = LoopConfig(period_s=1 / 50, max_age_periods=3.0)
+    bound_s, source = age_bound_s(config)
+    assert (bound_s, source) == (pytest.approx(3 / 50), "LoopConfig.max_age_s")
+    assert age_bound_s(object()) == (FALLBACK_AGE_BOUND_S, age_bound_s(object())[1])
+    assert age_bound_s(object())[1].startswith("2/63 s")
 
 
 def test_help_describes_the_bench_and_does_not_run_it(capsys: pytest.CaptureFixture[str]) -> None:
