@@ -13,6 +13,7 @@ Valid frame's true age against the bridge's own imaging time.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 
@@ -20,6 +21,8 @@ import numpy as np
 import pytest
 
 from firmware_py.runtime.loop import Iteration
+from firmware_py.runtime.plausibility import PlausibilityConfig
+from firmware_py.runtime.registration import RegistrationConfig
 from hal.can_wire import ErrorCode, State
 from hal.types import GreyImage
 
@@ -35,6 +38,17 @@ def sent_angles(its: list[Iteration]) -> dict[int, float]:
 
 
 _clean: dict[str, dict[int, float]] = {}
+
+
+def wrong_valid(its: list[Iteration], clean: dict[int, float]) -> list[tuple[int, float, float]]:
+    """(iteration, angle sent, clean angle) of each Valid frame more than 5 deg off."""
+    return [
+        (it.index, it.report.angle_deg, clean[it.index])
+        for it in its
+        if it.valid
+        and it.report is not None
+        and abs(it.report.angle_deg - clean[it.index]) > WRONG_DEG
+    ]
 
 
 def clean_run(rig_factory: Callable[..., Rig], seconds: float) -> dict[int, float]:
@@ -70,14 +84,7 @@ def test_image_fault_sends_no_wrong_valid_angle(
         rig.sim.images.mode = None
 
     its = rig.run({ONSET: on, END: off})
-    wrong = [
-        (it.index, it.report.angle_deg, clean[it.index])
-        for it in its
-        if it.valid
-        and it.report is not None
-        and abs(it.report.angle_deg - clean[it.index]) > WRONG_DEG
-    ]
-    assert wrong == []
+    assert wrong_valid(its, clean) == []
     # Detected on the fault's first frame (the bridge renders one frame ahead; a freeze shows
     # on the second identical frame), with the fault's own code.
     k = first_index(its, lambda it: not it.valid, ONSET + 1)
@@ -165,3 +172,29 @@ def test_geometry_change_is_a_fault_with_its_own_code(rig_factory: Callable[...,
         (f.code, f.state) for f in rig.exo.node.faults
     ]
     assert_safe(rig)
+
+
+@pytest.mark.parametrize("mode", ["mirrored", "replay"])
+def test_without_the_gates_and_the_verification_the_same_faults_send_wrong_valid_angles(
+    rig_factory: Callable[..., Rig], mode: str
+) -> None:
+    """The test above can fail: with the per-frame gates off and the recovery check accepting
+    anything, a mirrored image and a replay send wrong Valid angles, as the audit found. (A
+    freeze does not here: the re-acquisition after it, which the loop did not do before the
+    trust rule, finds the points again even unchecked.)"""
+    clean = clean_run(rig_factory, 4.0)
+    gates_off = PlausibilityConfig(
+        min_quality=-1.0, max_rate_deg_s=math.inf, max_jump_deg=math.inf, min_look=-2.0,
+        replay_ratio=0.0,
+    )  # fmt: skip
+    accept_all = RegistrationConfig(min_healthy_share=0.0, max_fb_error_px=math.inf)
+    rig = rig_factory(max_seconds=4.0, plausibility=gates_off, registration=accept_all)
+
+    def on() -> None:
+        rig.sim.images.mode = mode
+
+    def off() -> None:
+        rig.sim.images.mode = None
+
+    its = rig.run({ONSET: on, END: off})
+    assert len(wrong_valid(its, clean)) > 5
