@@ -8,7 +8,9 @@ model's calibration and the frames just before it:
   - *look*: the normalised correlation of the frame's thumbnail with the keyframe it
     resembles most. Each thumbnail has its row means removed first, because a B-mode image's
     brightness falls with depth alike in every column: without that, a mirrored image or another
-    muscle correlates as well as the right one. Under `min_look` the image is unexpected.
+    muscle correlates as well as the right one. Under `min_look`, and under it against the last
+    frame that looked right too, the image is unexpected (over a long session the view drifts
+    away from the calibration's keyframes, a frame at a time).
   - *replay*: a frame that repeats one of the last `replay_window_s` seconds almost exactly
     while it differs from the frame just before it, as a bridge replaying its buffer with fresh
     timestamps does. A live image always carries fresh speckle and electronic noise, so at
@@ -90,6 +92,7 @@ class ImageContent:
         self._ring = np.zeros((n, *grid_shape), dtype=np.int16)
         self._count = 0  # grids stored (the ring holds min(count, n) of them)
         self._match_age: int | None = None  # how far back the last frame's near copy was
+        self._recent: npt.NDArray[np.float32] | None = None  # the last expected frame's thumb
         self._scratch = np.zeros_like(self._ring)
         self.look = math.nan  # the last frame's, for reports
         self.replay_ratio = math.nan
@@ -99,10 +102,18 @@ class ImageContent:
     def judge(self, image: GreyImage) -> bool:
         """True if the frame is unexpected (unlike every keyframe, or a replay)."""
         c = self.config
-        self.look = float(np.max(self._thumbs @ look_thumbnail(image)))
+        thumb = look_thumbnail(image)
+        self.look = float(np.max(self._thumbs @ thumb))
         grid = image[:: self._step, :: self._step].astype(np.int16)
         self.replayed = self._replayed(grid)
-        self.unlike = self.look < c.min_look
+        # Unlike the keyframes *and* unlike the last frame that looked right: over minutes the
+        # view drifts from the calibration's (the probe slips over the skin, the speckle
+        # renews) while each frame stays like the one before; a mirrored or foreign image is
+        # unlike both at once.
+        like_recent = self._recent is not None and float(self._recent @ thumb) >= c.min_look
+        self.unlike = self.look < c.min_look and not like_recent
+        if not self.unlike:
+            self._recent = thumb
         n = len(self._ring)
         self._ring[self._count % n] = grid
         self._count += 1
