@@ -73,7 +73,9 @@ class LoopConfig:
     # `late_window` frames in a row: DEGRADED (IMAGE_TOO_OLD).
     max_age_periods: float = 2.0
     late_window: int = 6
-    min_healthy_share: float = 0.5  # of the model's kept points
+    # Of the model's kept points: the share the re-verification accepts (registration.py),
+    # so that a frame verified with a quarter of its points is not refused for that at once.
+    min_healthy_share: float = 0.25
     min_healthy_points: int = 20
     angle_limit_deg: float = 100.0  # beyond the physiological range: out of range
     exo_heartbeat: bool = True  # act on the exoskeleton's heartbeat (False: benches, no exo)
