@@ -4,14 +4,29 @@ Two quartz clocks drift apart by tens of ppm (over 40 ms an hour), and every hos
 the device time plus a transport delay that is never negative but often large (USB-serial
 latency timers, scheduling). So the map `host = offset + (1 + drift) * device` is fitted to the
 **lower envelope** of the (device, host) pairs: per block of device time only the pair with the
-smallest host-minus-device delay is kept (the one that waited least), and those minima feed a
-two-parameter recursive least squares with forgetting, so the estimate follows slow changes
-(temperature) without storing history. What remains is the smallest transport delay, which no
-timestamp can reveal: the map is biased late by that (about 1 ms for a USB-serial adapter).
+smallest host-minus-device delay is kept (the one that waited least), and a straight line is
+fitted to those block minima. What remains is the smallest transport delay, which no timestamp
+can reveal: the map is biased late by that (about 1 ms for a USB-serial adapter).
+
+A process starved of CPU (a loaded machine, a sped-up simulation) reads whole blocks late: every
+pair of such a block waited hundreds of milliseconds, and its minimum is that late too. A fit
+that trusts every block minimum reads a stretch of late blocks as a clock running fast (an
+audit saw 5,750-22,481 ppm instead of 0.1). So the fit is robust in three ways:
+
+- blocks whose minimum lies more than `late_s` above the envelope (the line through the lowest
+  blocks at the current slope) are rejected as late and do not pull the line, however many
+  there are; a block that lies *below* it always counts (it shows the envelope is lower);
+- the drift has a prior: quartz clocks differ by tens of ppm, so the slope is shrunk towards 0
+  with a prior of `DRIFT_PRIOR_PPM` (a fit over two blocks 0.5 s apart cannot claim 1000 ppm
+  from a millisecond of jitter) and bounded by `max_drift_ppm`;
+- the fit is recomputed from the last `window_blocks` block minima at every block (an online
+  estimate that follows slow changes such as temperature); a device clock that jumps back (the
+  device restarted) starts a new fit.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Sequence
 
 import numpy as np
@@ -21,19 +36,47 @@ from .types import AngleSample
 
 FloatArray = npt.NDArray[np.float64]
 
+# The slope's prior: clocks of this kind differ by tens of ppm; a block minimum scatters by
+# about a millisecond. Their ratio sets how much device time the fit needs before it believes
+# a drift: over 10 s of blocks the prior moves the estimate by under 1 %, over 2 s by about 20 %.
+DRIFT_PRIOR_PPM = 200.0
+BLOCK_JITTER_S = 0.001
+
 
 class ClockAligner:
-    """Online estimate of `host_s = offset_s + device_s + drift * (device_s - device_ref)`."""
+    """Online estimate of `host_s = offset_s + device_s + drift * (device_s - device_ref)`.
 
-    def __init__(self, block_s: float = 0.5, forgetting: float = 0.99) -> None:
+    `block_s`: the device-time block over which the smallest delay is kept. `window_blocks`:
+    how many block minima the fit uses (None: all, e.g. to map a recorded trial). `late_s`: how
+    far above the envelope a block minimum may lie and still count. `max_drift_ppm`: the bound
+    on the slope (no quartz clock is that far off).
+    """
+
+    def __init__(
+        self,
+        block_s: float = 0.5,
+        *,
+        window_blocks: int | None = 1200,
+        late_s: float = 0.02,
+        max_drift_ppm: float = 1000.0,
+    ) -> None:
         self.block_s = block_s
-        self.forgetting = forgetting
+        self.window_blocks = window_blocks
+        self.late_s = late_s
+        self.max_drift = max_drift_ppm * 1e-6
+        self._reset()
+        self.resets = 0  # times the device clock jumped back and the fit started again
+
+    def _reset(self) -> None:
         self._ref: float | None = None  # first device time; keeps the regression well scaled
-        self._block_end = 0.0
+        self._block = 0  # index of the open block: floor((device - ref) / block_s)
+        self._last_x = 0.0
         self._best: tuple[float, float] | None = None  # (delay, x) with the smallest delay
+        self._x: deque[float] = deque(maxlen=self.window_blocks)
+        self._y: deque[float] = deque(maxlen=self.window_blocks)
         self._theta = np.zeros(2)  # [offset_s, drift]
-        self._P = np.eye(2) * 1e6
-        self.blocks = 0
+        self.blocks = 0  # blocks closed (since the start, or the last reset)
+        self.late_blocks = 0  # of the blocks in the window, those rejected as late
 
     @property
     def ready(self) -> bool:
@@ -50,37 +93,78 @@ class ClockAligner:
         return float(self._theta[1]) * 1e6
 
     def add(self, device_s: float, host_s: float) -> None:
-        x = 0.0 if self._ref is None else device_s - self._ref
-        delay = host_s - device_s
-        if self._ref is None:
-            self._ref = device_s
-            self._block_end = device_s + self.block_s
-            # Centre the prior on the first delay: a prior at 0 would pull the fit by its
-            # weight (1 / P) times the offset, which is milliseconds once the host clock has
-            # run for an hour (monotonic time since boot), and more with every day of uptime.
-            self._theta[0] = delay
-        if device_s >= self._block_end:
-            self._close_block()
-            self._block_end += self.block_s * (1 + (device_s - self._block_end) // self.block_s)
-        if self._best is None or delay < self._best[0]:
-            self._best = (delay, x)
+        self.add_many(np.array([device_s]), np.array([host_s]))
 
     def add_samples(self, samples: Sequence[AngleSample]) -> None:
-        for s in samples:
-            self.add(s.device_time_s, s.host_time_ns * 1e-9)
+        n = len(samples)
+        device_s = np.fromiter((s.device_time_s for s in samples), float, n)
+        host_s = np.fromiter((s.host_time_ns for s in samples), float, n) * 1e-9
+        self.add_many(device_s, host_s)
+
+    def add_many(self, device_s: npt.ArrayLike, host_s: npt.ArrayLike) -> None:
+        """Pairs in device-time order (a driver's batch): each block keeps its smallest delay."""
+        d = np.asarray(device_s, dtype=float).reshape(-1)
+        h = np.asarray(host_s, dtype=float).reshape(-1)
+        if d.size == 0:
+            return
+        if self._ref is not None and d[0] - self._ref < self._last_x - max(1.0, 2 * self.block_s):
+            resets = self.resets + 1  # the device clock went back: a restarted device
+            self._reset()
+            self.resets = resets
+        if self._ref is None:
+            self._ref = float(d[0])
+            # Centre the offset on the first delay: the host clock reads hours or days
+            # (monotonic time since boot), the offset must not start from 0.
+            self._theta[0] = float(h[0] - d[0])
+        x = d - self._ref
+        delay = h - d
+        ids = np.floor(x / self.block_s).astype(np.int64)
+        cuts = np.flatnonzero(np.diff(ids)) + 1
+        for lo, hi in zip([0, *cuts.tolist()], [*cuts.tolist(), d.size], strict=True):
+            block = int(ids[lo])
+            if block > self._block:
+                self._close_block()
+                self._block = block
+            j = lo + int(np.argmin(delay[lo:hi]))
+            if self._best is None or delay[j] < self._best[0]:
+                self._best = (float(delay[j]), float(x[j]))
+        self._last_x = max(self._last_x, float(x[-1]))
 
     def _close_block(self) -> None:
         if self._best is None:
             return
         y, x = self._best
         self._best = None
-        phi = np.array([1.0, x])
-        lam = self.forgetting
-        Pphi = self._P @ phi
-        gain = Pphi / (lam + phi @ Pphi)
-        self._theta = self._theta + gain * (y - phi @ self._theta)
-        self._P = (self._P - np.outer(gain, Pphi)) / lam
+        self._x.append(x)
+        self._y.append(y)
         self.blocks += 1
+        self._fit()
+
+    def _fit(self) -> None:
+        """The line under the block minima, late blocks left out (see the module docstring)."""
+        x = np.asarray(self._x)
+        y = np.asarray(self._y)
+        b = float(self._theta[1]) if self.blocks > 1 else 0.0
+        keep = np.ones(len(x), dtype=bool)
+        for _ in range(4):  # the late set settles in one or two rounds
+            envelope = float(np.min(y - b * x))
+            on_time = (y - envelope - b * x) <= self.late_s
+            b_new = self._slope(x[on_time], y[on_time])
+            settled = bool(np.array_equal(on_time, keep)) and abs(b_new - b) < 1e-9
+            keep, b = on_time, b_new
+            if settled:
+                break
+        self._theta = np.array([float(np.mean(y[keep] - b * x[keep])), b])
+        self.late_blocks = int(np.count_nonzero(~keep))
+
+    def _slope(self, x: FloatArray, y: FloatArray) -> float:
+        """Least-squares slope with the drift prior (ridge towards 0), bounded."""
+        if len(x) < 2:
+            return float(self._theta[1])
+        dx = x - np.mean(x)
+        prior = (BLOCK_JITTER_S / (DRIFT_PRIOR_PPM * 1e-6)) ** 2
+        b = float(np.dot(dx, y - np.mean(y)) / (np.dot(dx, dx) + prior))
+        return float(np.clip(b, -self.max_drift, self.max_drift))
 
     def to_host(self, device_s: npt.ArrayLike) -> FloatArray:
         """Host seconds for device seconds (arrays welcome)."""

@@ -224,11 +224,13 @@ class Recorder:
                 "offset_s": aligner.offset_s if aligner.blocks else None,
                 "drift_ppm": aligner.drift_ppm if aligner.ready else None,
                 "blocks": aligner.blocks,
+                "late_blocks": aligner.late_blocks,
             }
 
         return {
             "method": "hal.clock.ClockAligner: host = offset + device + drift * (device - first "
-            "device time), fitted to the smallest transport delay per 0.5 s block",
+            "device time), fitted to the smallest transport delay per 0.5 s block, blocks more "
+            "than 20 ms above that envelope left out as late",
             "probe": one(self._probe_clock),
             "goniometer": one(self._gonio_clock),
         }

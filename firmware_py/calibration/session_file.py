@@ -398,9 +398,8 @@ def _to_host_s(device_s: FloatArray, host_s: FloatArray) -> FloatArray:
     """
     if len(device_s) == 0:
         return np.zeros(0)
-    aligner = ClockAligner(block_s=0.5, forgetting=1.0)
-    for d, h in zip(device_s.tolist(), host_s.tolist(), strict=True):
-        aligner.add(d, h)
+    aligner = ClockAligner(block_s=0.5, window_blocks=None)
+    aligner.add_many(device_s, host_s)
     if aligner.ready:
         return aligner.to_host(device_s)
     return np.asarray(device_s + float(np.min(host_s - device_s)))

@@ -16,6 +16,8 @@ Without alignment (device time taken as host time) the error is tens of degrees.
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
+import pytest
 
 from hal.clock import ClockAligner, angles_at, resample
 from hal.goniometer import Goniometer, GoniometerConfig
@@ -80,3 +82,55 @@ def test_a_host_clock_that_has_run_for_a_day_does_not_bias_a_short_fit() -> None
         aligner.add(float(d), float(h))
     error_s = aligner.to_host(dev) - (dev + 86_400.001)
     assert np.max(np.abs(error_s)) < 1e-4, np.max(np.abs(error_s))
+
+
+def _starved_arrivals(
+    rate_hz: float, pattern: str, seed: int = 3
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Device times, host arrivals and the true lower envelope of a stream read by a starved
+    process: a device 40 ppm slow and 3.2 s off, 1 ms + exponential(0.5 ms) transport delay,
+    and a reader that is held up. "stalls": 30 random stalls of 0.2-1.5 s (what was due
+    arrives at once when it runs again). "lagging": from 40 % of the stream on, the reader
+    stays 0.3-1 s behind to the end (a backlog it never catches up with, as the simulated
+    bridge's ring buffer saw it: no block of that stretch is on time)."""
+    rng = np.random.default_rng(seed)
+    dev = np.arange(0.0, 120.0, 1 / rate_hz)
+    envelope = 3.2 + dev + 40e-6 * dev + 0.001
+    host = envelope + rng.exponential(0.0005, dev.size)
+    if pattern == "stalls":
+        for start in rng.uniform(0.0, 118.0, 30):
+            end = start + rng.uniform(0.2, 1.5)
+            held = (host - 3.2 >= start) & (host - 3.2 < end)
+            host[held] = 3.2 + end + rng.exponential(0.0005, int(held.sum()))
+    else:
+        behind = dev >= 48.0
+        lag = 0.3 + 0.7 * rng.random(int(behind.sum())).cumsum() / behind.sum()
+        host[behind] += lag + 0.05 * rng.random(lag.size)
+    return dev, np.maximum.accumulate(host), envelope  # arrivals keep their order
+
+
+@pytest.mark.parametrize("rate_hz", [63.0, 1000.0])
+@pytest.mark.parametrize("pattern", ["stalls", "lagging"])
+@pytest.mark.parametrize("window", [1200, None])
+def test_late_deliveries_of_a_starved_reader_do_not_fake_a_drift(
+    rate_hz: float, pattern: str, window: int | None
+) -> None:
+    dev, host, envelope = _starved_arrivals(rate_hz, pattern)
+    aligner = ClockAligner(window_blocks=window)
+    for lo in range(0, dev.size, 16):  # in driver-sized batches, as the recorder feeds it
+        aligner.add_many(dev[lo : lo + 16], host[lo : lo + 16])
+    error_ms = (aligner.to_host(dev) - envelope) * 1e3
+    print(f"drift {aligner.drift_ppm:.2f} ppm, map error {np.max(np.abs(error_ms)):.3f} ms, "
+          f"{aligner.late_blocks} of {aligner.blocks} blocks late")  # fmt: skip
+    assert abs(aligner.drift_ppm - 40.0) < 5.0
+    assert np.max(np.abs(error_ms)) < 1.0
+    assert aligner.late_blocks > 10  # the late blocks were seen, and left out
+
+
+def test_a_device_clock_that_restarts_starts_a_new_fit() -> None:
+    dev = np.arange(0.0, 20.0, 1 / 63)
+    aligner = ClockAligner()
+    aligner.add_many(dev, dev + 100.0 + 0.002)
+    aligner.add_many(dev, dev + 130.0 + 0.002)  # rebooted 30 s later: its clock starts at 0
+    assert aligner.resets == 1
+    np.testing.assert_allclose(aligner.to_host(dev[:-40]), dev[:-40] + 130.002, atol=1e-4)
