@@ -9,16 +9,18 @@ fitted to those block minima. What remains is the smallest transport delay, whic
 can reveal: the map is biased late by that (about 1 ms for a USB-serial adapter).
 
 A process starved of CPU (a loaded machine, a sped-up simulation) reads whole blocks late: every
-pair of such a block waited hundreds of milliseconds, and its minimum is that late too. A fit
-that trusts every block minimum reads a stretch of late blocks as a clock running fast (an
-audit saw 5,750-22,481 ppm instead of 0.1). So the fit is robust in three ways:
+pair of such a block waited tens or hundreds of milliseconds, and its minimum is that late too.
+A fit that trusts every block minimum reads a stretch of late blocks as a clock running fast
+(an audit saw 5,750-22,481 ppm instead of 0.1). So the fit is robust:
 
-- blocks whose minimum lies more than `late_s` above the envelope (the line through the lowest
-  blocks at the current slope) are rejected as late and do not pull the line, however many
-  there are; a block that lies *below* it always counts (it shows the envelope is lower);
-- the drift has a prior: quartz clocks differ by tens of ppm, so the slope is shrunk towards 0
-  with a prior of `DRIFT_PRIOR_PPM` (a fit over two blocks 0.5 s apart cannot claim 1000 ppm
-  from a millisecond of jitter) and bounded by `max_drift_ppm`;
+- the envelope is the line under *every* block minimum (at the slope so far), and only blocks
+  within `late_s` (3 ms) of it count: the minima of a healthy stream scatter by a fraction of
+  a millisecond, those of a starved reader's blocks by tens to hundreds, and however many late
+  blocks there are, they cannot lift the line; a block below it always counts (it is the
+  envelope);
+- the drift is refitted to the on-time blocks with a prior: quartz clocks differ by tens of
+  ppm, so the slope is shrunk towards 0 (`DRIFT_PRIOR_PPM`) and bounded by `max_drift_ppm`; a
+  second of blocks cannot claim 1000 ppm from a millisecond of jitter;
 - the fit is recomputed from the last `window_blocks` block minima at every block (an online
   estimate that follows slow changes such as temperature); a device clock that jumps back (the
   device restarted) starts a new fit.
@@ -36,11 +38,13 @@ from .types import AngleSample
 
 FloatArray = npt.NDArray[np.float64]
 
-# The slope's prior: clocks of this kind differ by tens of ppm; a block minimum scatters by
-# about a millisecond. Their ratio sets how much device time the fit needs before it believes
-# a drift: over 10 s of blocks the prior moves the estimate by under 1 %, over 2 s by about 20 %.
-DRIFT_PRIOR_PPM = 200.0
-BLOCK_JITTER_S = 0.001
+# The drift's prior: quartz clocks differ by tens of ppm (HARDWARE.md: over 40 ms an hour is
+# 11 ppm), and the minima of healthy blocks scatter by about a millisecond. Their ratio is how
+# much device time the fit needs before it believes a drift: the estimate over 20 s of blocks
+# keeps 77 % of what the blocks say, over a minute 97 %; a few seconds of blocks that a reader
+# falling behind made 3 ms late read as tens of ppm, not thousands.
+DRIFT_PRIOR_PPM = 100.0
+BLOCK_SCATTER_S = 0.001
 
 
 class ClockAligner:
@@ -49,16 +53,17 @@ class ClockAligner:
     `block_s`: the device-time block over which the smallest delay is kept. `window_blocks`:
     how many block minima the fit uses (None: all, e.g. to map a recorded trial). `late_s`: how
     far above the envelope a block minimum may lie and still count. `max_drift_ppm`: the bound
-    on the slope (no quartz clock is that far off).
+    on the slope (no quartz clock is that far off). `late_blocks`: of the window's blocks, how
+    many were left out as late.
     """
 
     def __init__(
         self,
         block_s: float = 0.5,
         *,
-        window_blocks: int | None = 1200,
-        late_s: float = 0.02,
-        max_drift_ppm: float = 1000.0,
+        window_blocks: int | None = 240,
+        late_s: float = 0.003,
+        max_drift_ppm: float = 500.0,
     ) -> None:
         self.block_s = block_s
         self.window_blocks = window_blocks
@@ -141,28 +146,32 @@ class ClockAligner:
         self._fit()
 
     def _fit(self) -> None:
-        """The line under the block minima, late blocks left out (see the module docstring)."""
+        """The line under the on-time block minima (see the module docstring).
+
+        From the drift so far (0 at first), the envelope is the line of that slope under every
+        block minimum; the blocks within `late_s` of it are on time, and the slope is refitted
+        to them (least squares with the quartz prior); a few rounds settle it."""
         x = np.asarray(self._x)
         y = np.asarray(self._y)
         b = float(self._theta[1]) if self.blocks > 1 else 0.0
-        keep = np.ones(len(x), dtype=bool)
-        for _ in range(4):  # the late set settles in one or two rounds
+        for _ in range(8):
             envelope = float(np.min(y - b * x))
             on_time = (y - envelope - b * x) <= self.late_s
             b_new = self._slope(x[on_time], y[on_time])
-            settled = bool(np.array_equal(on_time, keep)) and abs(b_new - b) < 1e-9
-            keep, b = on_time, b_new
-            if settled:
+            if abs(b_new - b) < 1e-7:  # 0.1 ppm
                 break
-        self._theta = np.array([float(np.mean(y[keep] - b * x[keep])), b])
-        self.late_blocks = int(np.count_nonzero(~keep))
+            b = b_new
+        envelope = float(np.min(y - b * x))
+        on_time = (y - envelope - b * x) <= self.late_s
+        self._theta = np.array([float(np.mean(y[on_time] - b * x[on_time])), b])
+        self.late_blocks = int(np.count_nonzero(~on_time))
 
     def _slope(self, x: FloatArray, y: FloatArray) -> float:
-        """Least-squares slope with the drift prior (ridge towards 0), bounded."""
+        """Least-squares slope shrunk towards 0 by the quartz prior, bounded by `max_drift`."""
         if len(x) < 2:
-            return float(self._theta[1])
+            return 0.0
         dx = x - np.mean(x)
-        prior = (BLOCK_JITTER_S / (DRIFT_PRIOR_PPM * 1e-6)) ** 2
+        prior = (BLOCK_SCATTER_S / (DRIFT_PRIOR_PPM * 1e-6)) ** 2  # in s^2 of device time
         b = float(np.dot(dx, y - np.mean(y)) / (np.dot(dx, dx) + prior))
         return float(np.clip(b, -self.max_drift, self.max_drift))
 
