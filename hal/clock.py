@@ -19,8 +19,9 @@ A fit that trusts every block minimum reads a stretch of late blocks as a clock 
   blocks there are, they cannot lift the line; a block below it always counts (it is the
   envelope);
 - the drift is refitted to the on-time blocks with a prior: quartz clocks differ by tens of
-  ppm, so the slope is shrunk towards 0 (`DRIFT_PRIOR_PPM`) and bounded by `max_drift_ppm`; a
-  second of blocks cannot claim 1000 ppm from a millisecond of jitter;
+  ppm, so the slope is shrunk towards 0 (`DRIFT_PRIOR_PPM`, weighed by how much the blocks
+  scatter) and bounded by `max_drift_ppm`; seconds of blocks cannot claim 1000 ppm from a
+  millisecond of jitter;
 - the fit is recomputed from the last `window_blocks` block minima at every block (an online
   estimate that follows slow changes such as temperature); a device clock that jumps back (the
   device restarted) starts a new fit.
@@ -39,12 +40,15 @@ from .types import AngleSample
 FloatArray = npt.NDArray[np.float64]
 
 # The drift's prior: quartz clocks differ by tens of ppm (HARDWARE.md: over 40 ms an hour is
-# 11 ppm), and the minima of healthy blocks scatter by about a millisecond. Their ratio is how
-# much device time the fit needs before it believes a drift: the estimate over 20 s of blocks
-# keeps 77 % of what the blocks say, over a minute 97 %; a few seconds of blocks that a reader
-# falling behind made 3 ms late read as tens of ppm, not thousands.
-DRIFT_PRIOR_PPM = 100.0
-BLOCK_SCATTER_S = 0.001
+# 11 ppm), and the minima of on-time blocks scatter by a fraction of a millisecond (at least
+# this much is assumed; a loaded machine's, about 1 ms). Their ratio is how much device time the
+# fit needs before it believes a drift: blocks that scatter by 0.2 ms keep 97 % of what they say
+# over 10 s; by 1 ms, 13 % over 10 s, 76 % over a minute, 97 % over 2 minutes. So seconds of
+# blocks that a reader falling behind made 1-3 ms late read as ppm, not thousands, and a real
+# drift is believed once enough blocks say so (the map's error meanwhile: a few ms a minute).
+DRIFT_PRIOR_PPM = 30.0
+BLOCK_SCATTER_S = 0.0002
+SCATTER_PRIOR_BLOCKS = 5
 
 
 class ClockAligner:
@@ -91,6 +95,19 @@ class ClockAligner:
     def offset_s(self) -> float:
         """Host minus device time at the first device time seen."""
         return float(self._theta[0])
+
+    @property
+    def device_ref_s(self) -> float:
+        """The first device time seen: the drift term counts from it."""
+        return self._ref or 0.0
+
+    def as_dict(self) -> dict[str, float]:
+        """The map as plain numbers (`host_from_map` applies it), e.g. for a recording."""
+        return {
+            "device_ref_s": self.device_ref_s,
+            "offset_s": self.offset_s,
+            "drift_ppm": self.drift_ppm,
+        }
 
     @property
     def drift_ppm(self) -> float:
@@ -150,14 +167,15 @@ class ClockAligner:
 
         From the drift so far (0 at first), the envelope is the line of that slope under every
         block minimum; the blocks within `late_s` of it are on time, and the slope is refitted
-        to them (least squares with the quartz prior); a few rounds settle it."""
+        to them (least squares with the quartz prior, weighed by how much they scatter about
+        it); a few rounds settle it."""
         x = np.asarray(self._x)
         y = np.asarray(self._y)
         b = float(self._theta[1]) if self.blocks > 1 else 0.0
         for _ in range(8):
             envelope = float(np.min(y - b * x))
             on_time = (y - envelope - b * x) <= self.late_s
-            b_new = self._slope(x[on_time], y[on_time])
+            b_new, _ = self._slope(x[on_time], y[on_time])
             if abs(b_new - b) < 1e-7:  # 0.1 ppm
                 break
             b = b_new
@@ -166,14 +184,25 @@ class ClockAligner:
         self._theta = np.array([float(np.mean(y[on_time] - b * x[on_time])), b])
         self.late_blocks = int(np.count_nonzero(~on_time))
 
-    def _slope(self, x: FloatArray, y: FloatArray) -> float:
-        """Least-squares slope shrunk towards 0 by the quartz prior, bounded by `max_drift`."""
+    def _slope(self, x: FloatArray, y: FloatArray) -> tuple[float, float]:
+        """Least-squares slope shrunk towards 0 by the quartz prior, bounded by `max_drift`, and
+        the blocks' scatter about it (robust: 1.48 median absolute deviations, at least
+        `BLOCK_SCATTER_S`, 1 ms while they are few): the more they scatter, the more device time
+        the drift needs."""
         if len(x) < 2:
-            return 0.0
+            return 0.0, BLOCK_SCATTER_S
         dx = x - np.mean(x)
-        prior = (BLOCK_SCATTER_S / (DRIFT_PRIOR_PPM * 1e-6)) ** 2  # in s^2 of device time
-        b = float(np.dot(dx, y - np.mean(y)) / (np.dot(dx, dx) + prior))
-        return float(np.clip(b, -self.max_drift, self.max_drift))
+        dy = y - np.mean(y)
+        raw = float(np.dot(dx, dy) / np.dot(dx, dx)) if np.dot(dx, dx) > 0 else 0.0
+        residual = dy - raw * dx
+        mad = 1.4826 * float(np.median(np.abs(residual - np.median(residual))))
+        # A few blocks cannot say how much they scatter: the loaded machine's 1 ms, weighed as
+        # SCATTER_PRIOR_BLOCKS blocks, until they are many.
+        n, k = len(x), SCATTER_PRIOR_BLOCKS
+        scatter = max(BLOCK_SCATTER_S, float(np.sqrt((n * mad**2 + k * 0.001**2) / (n + k))))
+        prior = (scatter / (DRIFT_PRIOR_PPM * 1e-6)) ** 2  # in s^2 of device time
+        b = float(np.dot(dx, dy) / (np.dot(dx, dx) + prior))
+        return float(np.clip(b, -self.max_drift, self.max_drift)), scatter
 
     def to_host(self, device_s: npt.ArrayLike) -> FloatArray:
         """Host seconds for device seconds (arrays welcome)."""
@@ -181,6 +210,14 @@ class ClockAligner:
         d = np.asarray(device_s, dtype=float)
         x = d - ref
         return np.asarray(d + self._theta[0] + self._theta[1] * x, dtype=float)
+
+
+def host_from_map(device_s: npt.ArrayLike, clock_map: dict[str, float]) -> FloatArray:
+    """Host seconds for device seconds through a map stored by `ClockAligner.as_dict`."""
+    d = np.asarray(device_s, dtype=float)
+    x = d - float(clock_map["device_ref_s"])
+    drift = float(clock_map["drift_ppm"]) * 1e-6
+    return np.asarray(d + float(clock_map["offset_s"]) + drift * x, dtype=float)
 
 
 def resample(src_t: npt.ArrayLike, values: npt.ArrayLike, dst_t: npt.ArrayLike) -> FloatArray:
