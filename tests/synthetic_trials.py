@@ -77,12 +77,16 @@ def write_session(
     `goniometer_holes` maps a trial's position to a (start, end) in trial seconds without
     goniometer samples (a stalled adapter or host).
     """
-    plan = GuidedPlan(n_trials=len(trials), n_cycles=5, period_s=PERIOD_S)
     host0_ns = 5_000_000_000
     t0 = 0.0
     seq = 0
     with SessionWriter(root, {"participant_id": participant}) as writer:
         for i, rec in enumerate(trials):
+            # The plan of as many cycles as the trial has: a trial shorter than its plan is one
+            # that lost its end, and reads back lossy.
+            cycles = round(len(rec.t_s) / FS_HZ / PERIOD_S)
+            first, last = (2, 1) if cycles >= 4 else (0, 0)
+            plan = GuidedPlan(len(trials), cycles, PERIOD_S, drop_first=first, drop_last=last)
             for take in range(2 if i in redone else 1):
                 start_ns = host0_ns + round(t0 * 1e9)
                 number = writer.begin_trial(i, plan.trial(i), start_host_ns=start_ns)

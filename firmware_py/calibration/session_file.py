@@ -44,10 +44,11 @@ import numpy.typing as npt
 
 from hal.atomic_file import fsync_folder, replaced_atomically
 from hal.calibration import GoniometerCalibration
-from hal.clock import ClockAligner
+from hal.clock import ClockAligner, host_from_map
 from hal.errors import InputError
 from hal.types import AngleSample, Frame, GreyImage
 
+from .delivery import TrialDelivery, from_rows
 from .guided import TrialTarget
 
 FloatArray = npt.NDArray[np.float64]
@@ -171,6 +172,7 @@ class SessionWriter:
         self._trial: _TrialFiles | None = None
         self._recordings = 0
         self._takes: dict[int, int] = {}
+        self._names: dict[int, str] = {}  # recording number -> its name
         self._closed = False
         self._write_session(state="recording", complete=False)
 
@@ -258,7 +260,12 @@ class SessionWriter:
             fsync_folder(self.root)
             self._recordings += 1
             self._takes[index] = take
+            self._names[number] = name
             return number
+
+    def trial_name(self, recording: int) -> str:
+        """The name of recording number `recording` (`trial2`, `trial1-take2`)."""
+        return self._names.get(recording, f"recording {recording}")
 
     def add_frame(self, frame: Frame) -> None:
         with self._lock:
@@ -293,22 +300,70 @@ class SessionWriter:
             trial.n_angles += 1
             self._maybe_flush(trial, sample.host_time_ns)
 
+    def add_angles(self, samples: list[AngleSample]) -> None:
+        """Several goniometer samples in one call (a driver's batch): one lock, one chunk check."""
+        if not samples:
+            return
+        with self._lock:
+            trial = self._open_trial("add_angle")
+            self._start_chunk(trial, samples[0].host_time_ns)
+            trial.chunk_angles.extend(
+                f"{s.seq},{s.device_time_s:.6f},{s.host_time_ns},"
+                f"{float(s.angle_deg[0])!r},{float(s.angle_deg[1])!r},"
+                f"{s.raw_counts[0]},{s.raw_counts[1]},{s.status}\n"
+                for s in samples
+            )
+            trial.n_angles += len(samples)
+            self._maybe_flush(trial, samples[-1].host_time_ns)
+
     def flush(self) -> None:
         """Write the chunk in progress now (the writer does this about every `chunk_s`)."""
         with self._lock:
             if self._trial is not None:
                 self._trial.flush()
 
-    def end_trial(self, status: str) -> None:
-        """Close the open trial as "complete", "redone" or "aborted"."""
+    def end_trial(
+        self,
+        status: str,
+        delivery: TrialDelivery | None = None,
+        clock_map: dict[str, dict[str, float]] | None = None,
+    ) -> None:
+        """Close the open trial as "complete", "redone" or "aborted".
+
+        `delivery`: what the trial should have received and did (the recorder counts it),
+        written into trial.json with `lossy`, and summarised in session.json's metadata.
+        `clock_map`: per device the map from its clock to the host's that cut the trial
+        (`hal.clock.ClockAligner.as_dict`), so that reading it back puts every sample where
+        the recorder did.
+        """
         if status not in END_STATUSES:
             raise SessionFileError(f"end_trial: status must be one of {END_STATUSES}")
         with self._lock:
             trial = self._open_trial("end_trial")
             trial.close()
             trial.doc.update(status=status, frames=trial.n_frames, angles=trial.n_angles)
+            if delivery is not None:
+                trial.doc.update(lossy=delivery.lossy, delivery=delivery.as_dict())
+            if clock_map is not None:
+                trial.doc["clock_map"] = clock_map
             _write_json_atomic(trial.folder / "trial.json", trial.doc)
             self._trial = None
+            if delivery is not None:
+                self._summarise(trial.doc, delivery)
+
+    def _summarise(self, doc: dict[str, Any], delivery: TrialDelivery) -> None:
+        """session.json's `delivery`: each recording's counts and, if lossy, why."""
+        summary = dict(self.metadata.get("delivery") or {"lossy_trials": [], "trials": []})
+        entry = {
+            "recording": doc["recording"], "name": doc["name"], "status": doc["status"],
+            "lossy": delivery.lossy,
+            "frames": [delivery.probe.received, delivery.probe.expected],
+            "samples": [delivery.goniometer.received, delivery.goniometer.expected],
+            "causes": [c.text for c in delivery.causes()],
+        }  # fmt: skip
+        summary["trials"] = [*summary["trials"], entry]
+        summary["lossy_trials"] = [t["name"] for t in summary["trials"] if t["lossy"]]
+        self.update_metadata({"delivery": summary})
 
     def set_trial_status(self, recording: int, status: str) -> None:
         """Change an ended trial's status (a complete trial the user chose to redo)."""
@@ -325,6 +380,11 @@ class SessionWriter:
                 raise SessionFileError(f"{path}: cannot update ({err})") from err
             doc["status"] = status
             _write_json_atomic(path, doc)
+            summary = self.metadata.get("delivery")
+            if summary is not None:
+                trials = [{**t, "status": status} if t["recording"] == recording else t
+                          for t in summary["trials"]]  # fmt: skip
+                self.update_metadata({"delivery": {**summary, "trials": trials}})
 
     # -- internals --------------------------------------------------------------------------
 
@@ -390,14 +450,20 @@ def _complete_rows(path: Path, header: str, n_columns: int) -> list[list[str]]:
     return rows
 
 
-def _to_host_s(device_s: FloatArray, host_s: FloatArray) -> FloatArray:
-    """Device times on the host clock: the lower envelope of the delay (`ClockAligner`).
+def _to_host_s(
+    device_s: FloatArray, host_s: FloatArray, clock_map: dict[str, float] | None = None
+) -> FloatArray:
+    """Device times on the host clock: through the map that cut the trial when trial.json has
+    it (never after the arrival, as the recorder had it), else fitted to the lower envelope of
+    the delay (`ClockAligner`).
 
     Over less than two alignment blocks (a trial cut very short) the drift cannot be
     estimated: the smallest delay seen is used as the offset.
     """
     if len(device_s) == 0:
         return np.zeros(0)
+    if clock_map is not None:
+        return np.minimum(host_from_map(device_s, clock_map), host_s)
     aligner = ClockAligner(block_s=0.5, window_blocks=None)
     aligner.add_many(device_s, host_s)
     if aligner.ready:
@@ -433,6 +499,13 @@ class TrialRecording:
     frame_rows: npt.NDArray[np.int64]  # which stored frames the recording uses
     frame_seq: npt.NDArray[np.int64]
     angles: FloatArray = field(repr=False)  # (m, 3): time since start (s), channel 0, channel 1
+    # What the trial should have received and did (trial.json's `delivery`; counted from the
+    # files for sessions recorded without one): `delivery.lossy` trials are not trained on.
+    delivery: TrialDelivery | None = field(default=None, repr=False)
+
+    @property
+    def lossy(self) -> bool:
+        return self.delivery is not None and self.delivery.lossy
 
     @property
     def period_s(self) -> float:
@@ -524,14 +597,16 @@ def _read_trial(folder: Path) -> TrialRecording:
     f = np.asarray(frames, dtype=np.float64).reshape(-1, 4)
     a = np.asarray(angles, dtype=np.float64).reshape(-1, 8)
     start_s = float(start_ns) * 1e-9 if start_ns is not None else 0.0
-    frame_t = _to_host_s(f[:, 2], f[:, 3] * 1e-9) - start_s
-    angle_t = _to_host_s(a[:, 1], a[:, 2] * 1e-9) - start_s
+    maps = _clock_maps(folder, doc)
+    frame_t = _to_host_s(f[:, 2], f[:, 3] * 1e-9, maps.get("probe")) - start_s
+    angle_t = _to_host_s(a[:, 1], a[:, 2] * 1e-9, maps.get("goniometer")) - start_s
     if len(angle_t) >= 2:
         inside = (frame_t >= angle_t[0]) & (frame_t <= angle_t[-1])
     else:
         inside = np.zeros(len(frame_t), dtype=bool)
     t_s = frame_t[inside]
     angle_deg = np.interp(t_s, angle_t, a[:, 3]) if len(t_s) else np.zeros(0)
+    delivery = _delivery(folder, doc, status, target, f, a, frame_t, angle_t)
     mm = (float(doc.get("mm_per_px_x") or math.nan), float(doc.get("mm_per_px_y") or math.nan))
     return TrialRecording(
         name=str(doc.get("name") or folder.name), index=target.index,
@@ -542,4 +617,41 @@ def _read_trial(folder: Path) -> TrialRecording:
         frame_rows=np.flatnonzero(inside).astype(np.int64),
         frame_seq=f[inside, 1].astype(np.int64),
         angles=np.column_stack([angle_t, a[:, 3], a[:, 4]]) if len(a) else np.zeros((0, 3)),
+        delivery=delivery,
     )  # fmt: skip
+
+
+def _clock_maps(folder: Path, doc: dict[str, Any]) -> dict[str, dict[str, float]]:
+    stored = doc.get("clock_map")
+    if stored is None:
+        return {}
+    try:
+        return {
+            k: {n: float(stored[k][n]) for n in ("device_ref_s", "offset_s", "drift_ppm")}
+            for k in ("probe", "goniometer")
+        }
+    except (KeyError, TypeError, ValueError) as err:
+        raise SessionFileError(f"{folder / 'trial.json'}: malformed clock_map ({err})") from err
+
+
+def _delivery(
+    folder: Path, doc: dict[str, Any], status: str, target: TrialTarget, frames: FloatArray,
+    angles: FloatArray, frame_t: FloatArray, angle_t: FloatArray,
+) -> TrialDelivery:  # fmt: skip
+    """The recorder's account from trial.json, or one counted from the rows (older sessions,
+    and trials written without a recorder). A trial that did not run its course is counted
+    over what it holds."""
+    stored = doc.get("delivery")
+    if isinstance(stored, dict):
+        try:
+            return TrialDelivery.from_dict(stored)
+        except (KeyError, TypeError, ValueError) as err:
+            raise SessionFileError(f"{folder / 'trial.json'}: malformed delivery ({err})") from err
+    if status == "complete":
+        duration = target.duration_s
+    else:
+        duration = float(max([0.0, *frame_t[-1:].tolist(), *angle_t[-1:].tolist()]))
+    return from_rows(duration, {
+        "probe": (frames[:, 1].astype(np.int64), frames[:, 2], frame_t),
+        "goniometer": (angles[:, 0].astype(np.int64), angles[:, 1], angle_t),
+    })  # fmt: skip

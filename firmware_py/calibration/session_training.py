@@ -32,24 +32,37 @@ def goniometer_gap_s(trial: TrialRecording) -> float:
     return float(np.max(np.diff(edges)))
 
 
+def skip_reason(trial: TrialRecording) -> str | None:
+    """Why training must not use this trial (None: it may): not complete, no frames, lossy
+    (what it lost, and why), or a hole in the goniometer's samples."""
+    if trial.status != "complete":
+        return trial.status if trial.n_frames else f"{trial.status}, no frames"
+    if trial.lossy and trial.delivery is not None:
+        return trial.delivery.summary()
+    if trial.n_frames == 0:
+        return "complete, but no frame inside the goniometer's samples"
+    gap = goniometer_gap_s(trial)
+    if gap > MAX_GONIOMETER_GAP_S:
+        return f"no goniometer sample for {gap:.2f} s: its angles would be guessed"
+    return None
+
+
 def usable_trials(sessions: list[SessionData]) -> tuple[list[TrialRecording], list[str]]:
-    """The complete trials in recording order, and a note for each one skipped."""
+    """The complete trials in recording order, and a note for each one skipped (raises, naming
+    each trial and why, when none is left)."""
     trials: list[TrialRecording] = []
     skipped: list[str] = []
     for session in sessions:
         for trial in session.trials:
-            gap = goniometer_gap_s(trial)
-            if trial.status == "complete" and trial.n_frames > 0 and gap <= MAX_GONIOMETER_GAP_S:
+            why = skip_reason(trial)
+            if why is None:
                 trials.append(trial)
-                continue
-            if trial.status == "complete" and trial.n_frames > 0:
-                why = f"no goniometer sample for {gap:.2f} s: its angles would be guessed"
             else:
-                why = trial.status if trial.n_frames else f"{trial.status}, no frames"
-            skipped.append(f"{session.path.name}/{trial.name} ({why})")
+                skipped.append(f"{session.path.name}/{trial.name} ({why})")
     if not trials:
         names = ", ".join(str(s.path) for s in sessions)
-        raise InputError(f"no complete trial to train on in {names}")
+        found = "; ".join(skipped) if skipped else "it holds no trial"
+        raise InputError(f"no trial to train on in {names}: {found}")
     return trials, skipped
 
 

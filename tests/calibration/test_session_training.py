@@ -28,10 +28,11 @@ def test_a_trial_with_a_goniometer_hole_is_skipped_with_the_reason(tmp_path: Pat
     trials, skipped = usable_trials([session])
     assert [t.name for t in trials] == ["trial1"]
     (note,) = skipped
-    assert "trial2" in note and "no goniometer sample for 0.60 s" in note
+    # A hole is a loss: the trial reads back lossy, with the stretch without samples.
+    assert "trial2 (LOSSY" in note and "no goniometer samples for 0.60 s" in note
 
 
 def test_a_session_whose_only_trial_has_a_hole_is_refused(tmp_path: Path) -> None:
     root = write_session(tmp_path / "s", [trial(0, n_cycles=2)], goniometer_holes={0: (0.5, 1.0)})
-    with pytest.raises(InputError, match="no complete trial"):
+    with pytest.raises(InputError, match=r"no trial to train on in .*: s/trial1 \(LOSSY.*0\.50 s"):
         usable_trials([open_session(root)])
