@@ -12,9 +12,12 @@ once (a 1-d array) and returns one angle per time, or one angle for all.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import math
 import os
 import select
+import sys
 import termios
 import threading
 import time
@@ -289,6 +292,17 @@ class GoniometerSimCore:
     def unplug(self) -> None:
         self.unplugged = True
 
+    def pause_sampling(self) -> None:
+        """The adapter stops sampling (a sensor lead out, a brown-out) with the cable in: it
+        sends nothing and numbers nothing until `resume_sampling`."""
+        self.streaming = False
+
+    def resume_sampling(self, now_true_s: float) -> None:
+        """Sampling starts again at `now_true_s`: the SEQ numbers go on, the clock jumped."""
+        seq = self._seq
+        self._begin(now_true_s)
+        self._seq = seq
+
     def replug(self, now_true_s: float) -> None:
         """Put the cable back at true time `now_true_s`.
 
@@ -336,6 +350,10 @@ def _garble(data: bytes) -> bytes:
 
 # -- transport: a pty pair ------------------------------------------------------------------
 
+# Linux's pty buffer holds 4 KiB for the reader; most of that waiting means the host is not
+# reading (what it has read, it reads in far smaller steps than this).
+_PTY_FULL_BYTES = 2048
+
 _BAUD_OF_SPEED = {
     getattr(termios, f"B{b}"): b
     for b in (9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)
@@ -349,9 +367,14 @@ class PtyGoniometer(Closeable):
     The driver's baud rate is read off the pty's termios (master and slave share them), so a
     wrong baud rate garbles the line here as it would on a real UART. True time is
     `time.monotonic() - epoch_s` (default: now), so a session can give the probe the same epoch;
-    `speed` X makes it run X times faster than the wall clock (tests and demos). With
-    `max_backlog_samples`, samples more than that many behind (the host did not read, the pty
-    filled up) are lost as in a real adapter's FIFO, instead of all arriving late.
+    `speed` X makes it run X times faster than the wall clock (tests and demos).
+
+    With `max_backlog_samples`, the adapter has a FIFO of that many frames for a host that does
+    not read: once the pty's buffer is full (the host is not reading) and the FIFO is too,
+    what the adapter samples is lost, numbered but never sent, as in a real adapter's FIFO
+    overrun, and the host sees the SEQ gap. A simulator thread that was itself held up (a
+    starved process) loses nothing by that: when it runs again, it sends every sample due
+    since, late, as an adapter that kept sampling would have.
     """
 
     def __init__(
@@ -369,6 +392,8 @@ class PtyGoniometer(Closeable):
         self._master, self._slave = os.openpty()
         tty.setraw(self._slave)  # no echo or line editing before the driver opens its end
         self.path = os.ttyname(self._slave)
+        os.set_blocking(self._master, False)  # what the pty cannot take waits in the FIFO
+        self._unsent = bytearray()  # the adapter's FIFO: bytes produced, not yet in the pty
         self._t0 = time.monotonic() if epoch_s is None else epoch_s
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -392,12 +417,38 @@ class PtyGoniometer(Closeable):
                 if ready:
                     self.core.receive(os.read(master, 4096), baud, self.true_now())
                 now = self.true_now()
-                if self.max_backlog_samples is not None:
-                    self.core.overrun(now - self.max_backlog_samples / self.core.rate_hz)
-                out = self.core.produce(now, baud)
-                if out:
-                    os.write(master, out)
+                if self.max_backlog_samples is not None and self._host_not_reading():
+                    self.core.overrun(now)  # the FIFO is full: what is sampled now is lost
+                self._unsent += self.core.produce(now, baud)
+                if self._unsent:
+                    with contextlib.suppress(BlockingIOError):  # full: the host has not read
+                        del self._unsent[: os.write(master, self._unsent)]
         self._close_master()
+
+    def _host_not_reading(self) -> bool:
+        """The pty holds most of what it can (the host has not read it) and the FIFO behind
+        it is full: nowhere left for a new sample."""
+        assert self.max_backlog_samples is not None
+        fifo_full = len(self._unsent) >= self.max_backlog_samples * wire.DATA_FRAME_BYTES
+        if not fifo_full:
+            return False
+        waiting = fcntl.ioctl(self._slave, termios.FIONREAD, b"\0\0\0\0")
+        return int.from_bytes(waiting, sys.byteorder) >= _PTY_FULL_BYTES
+
+    def pause_sampling(self) -> None:
+        """The adapter stops sampling, cable in (`GoniometerSimCore.pause_sampling`)."""
+        with self._lock:
+            self.core.pause_sampling()
+
+    def resume_sampling(self) -> None:
+        with self._lock:
+            self.core.resume_sampling(self.true_now())
+
+    def stall(self, for_s: float) -> None:
+        """Hold this simulator's thread for `for_s` of wall time, as a starved process would:
+        the adapter keeps its sample clock, and sends what it sampled meanwhile afterwards."""
+        with self._lock:
+            time.sleep(for_s)
 
     def unplug(self) -> None:
         """Pull the cable: the driver's next read fails as it does on a vanished tty."""
