@@ -8,9 +8,11 @@ written, against the simulated participant's ground truth.
 from __future__ import annotations
 
 import json
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -18,6 +20,7 @@ import pytest
 from firmware_py.calibration.guided import GuidedPlan, GuidedProtocol
 from firmware_py.calibration.recorder import Recorder
 from firmware_py.calibration.session_file import SessionWriter, TrialRecording, open_session
+from hal.types import AngleSample, Frame
 from sonojoint.sim_recording import SimRig, sim_rig
 
 SPEED = 4.0
@@ -67,14 +70,22 @@ def test_guided_session_with_a_redo_and_late_polling(rig: SimRig, tmp_path: Path
         # Every frame of the trial is there, or missing as a SEQ gap: a loaded machine cannot
         # always render 4 x 63 frames a second, and the bridge's ring buffer then overwrites
         # some (about a fifth at a load average of 10 on 2 cores). How many is the machine's
-        # business; that none goes missing uncounted is the recorder's.
-        gaps = int(np.sum(np.diff(trial.frame_seq) - 1))
-        assert gaps < 0.5 * trial.n_frames
-        assert (
-            PLAN.trial_duration_s * 63.0 - 3
-            <= trial.n_frames + gaps
-            <= PLAN.trial_duration_s * 63.0 + 1
-        )
+        # business; that none goes missing uncounted is the recorder's, and its account in
+        # trial.json says so: expected (3 s at the 63 Hz it measured), received, SEQ gaps.
+        probe = trial.delivery.probe if trial.delivery is not None else None
+        assert probe is not None and probe.rate_source == "measured"
+        assert probe.rate_hz == pytest.approx(63.0, rel=1e-3)
+        assert probe.expected == round(PLAN.trial_duration_s * 63.0)
+        rows = (trial.folder / "frames.csv").read_text().count("\n") - 1
+        assert probe.received == rows
+        assert probe.expected - 1 <= probe.received + probe.seq_gaps <= probe.expected + 1
+        assert probe.seq_gaps < 0.5 * probe.expected
+        # Read back, a frame outside the goniometer's span has no angle: at most the edges.
+        assert probe.received - 2 <= trial.n_frames <= probe.received
+        gonio = trial.delivery.goniometer if trial.delivery is not None else None
+        assert gonio is not None and gonio.expected == 3000
+        assert gonio.expected - 1 <= gonio.received + gonio.seq_gaps <= gonio.expected + 1
+        assert trial.lossy == (probe.lossy() or gonio.lossy())
         assert trial.t_s[0] < 0.05 and trial.t_s[-1] > PLAN.trial_duration_s - 0.05
         # The simulated wrist followed the target this trial showed, and the goniometer
         # resampled to the frame times after clock alignment agrees with the truth.
@@ -84,6 +95,12 @@ def test_guided_session_with_a_redo_and_late_polling(rig: SimRig, tmp_path: Path
         assert next(trial.frames()).shape == (48, 72)
     alignment = session.metadata["clock_alignment"]
     assert alignment["probe"]["blocks"] > 10 and alignment["goniometer"]["blocks"] > 10
+    # Both clocks run at the host's rate here: whatever the load, no drift from late reads.
+    for device in ("probe", "goniometer"):
+        assert abs(alignment[device]["drift_ppm"]) < 100
+    summary = session.metadata["delivery"]
+    assert [t["name"] for t in summary["trials"]] == ["trial1", "trial1-take2", "trial2"]
+    assert summary["trials"][0]["status"] == "redone"
     assert session.metadata["geometry"]["height_px"] == 48
     c = recorder.counters()
     assert c.dropped == 0 and c.trials_written == 2  # the redone take is not counted
@@ -153,3 +170,164 @@ def test_a_writer_that_refuses_is_reported_and_the_devices_keep_streaming(
             time.sleep(0.02)
     assert recorder.error is not None and "session writer" in recorder.error
     assert recorder.counters().frames > frames and recorder.counters().frames_written == 0
+
+
+def _slowed(writer: SessionWriter, pause_s: float) -> SessionWriter:
+    """The writer's disk, slow: every write of samples takes `pause_s` (an SD card's fsync)."""
+    add_frame, add_angles = writer.add_frame, writer.add_angles
+
+    def slow_frame(frame: Frame) -> None:
+        time.sleep(pause_s)
+        add_frame(frame)
+
+    def slow_angles(samples: list[AngleSample]) -> None:
+        time.sleep(pause_s)
+        add_angles(samples)
+
+    writer.add_frame = slow_frame  # type: ignore[method-assign]
+    writer.add_angles = slow_angles  # type: ignore[method-assign]
+    return writer
+
+
+SHORT = GuidedPlan(
+    n_trials=1, n_cycles=3, period_s=1.0, drop_first=1, drop_last=1, rest_s=1.0, countdown_s=1.0
+)
+
+
+def _record(
+    rig: SimRig, writer: SessionWriter, during: Any = None, plan: GuidedPlan = SHORT, **kw: Any
+) -> Recorder:
+    """A guided plan through the recorder; `during(protocol, recorder)` is called as it polls."""
+    recorder = Recorder(rig.probe, rig.goniometer, writer, clock_ns=rig.clock_ns, **kw)
+    protocol = GuidedProtocol(plan)
+    protocol.add_listener(rig.session.on_protocol_event)
+    protocol.add_listener(recorder.handle)
+    with recorder:
+        while protocol.update(recorder.now_s()) != "done":
+            if during is not None:
+                during(protocol, recorder)
+            time.sleep(0.02)
+        assert recorder.flush(timeout_s=30.0)
+    writer.close()
+    return recorder
+
+
+def test_a_slow_disk_makes_the_trial_lossy_with_the_queue_named(
+    rig: SimRig, tmp_path: Path
+) -> None:
+    writer = _slowed(SessionWriter(tmp_path / "s", {"participant_id": "p"}), 0.005)
+    recorder = _record(rig, writer, queue_limit=8)
+    dropped = recorder.counters().dropped
+    assert dropped > 100  # the disk took 5 ms a write, the devices gave 4 x 1000 + 252 a second
+    session = open_session(tmp_path / "s")
+    assert session.complete  # the protocol ran its course; the trial did not get its samples
+    (trial,) = session.trials
+    assert trial.status == "complete" and trial.lossy
+    doc = json.loads((trial.folder / "trial.json").read_text())
+    assert doc["lossy"] is True and doc["delivery"]["lossy"] is True
+    codes = {c["code"] for c in doc["delivery"]["causes"]}
+    assert "disk_queue_full" in codes
+    d = trial.delivery
+    assert d is not None
+    queued = d.probe.queue_dropped + d.goniometer.queue_dropped
+    assert 0 < queued <= dropped  # those taken inside the trial, of all the queue dropped
+    assert "missing" not in codes  # every sample lost is lost to a cause that is named
+    summary = json.loads((tmp_path / "s" / "session.json").read_text())["metadata"]["delivery"]
+    assert summary["lossy_trials"] == ["trial1"]
+    assert any("disk queue full" in c for c in summary["trials"][0]["causes"])
+    assert recorder.deliveries()[0][0] == "trial1" and recorder.deliveries()[0][1].lossy
+
+
+def _starve(for_s: float) -> None:
+    """Hold the GIL in this thread for about `for_s`: every other thread of the process (the
+    device threads, the simulators) waits as on an overloaded machine."""
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(0.4)  # the interpreter hands the GIL over only every 0.4 s
+    try:
+        end = time.monotonic() + for_s
+        while time.monotonic() < end:
+            pass
+    finally:
+        sys.setswitchinterval(previous)
+
+
+def test_a_starved_process_is_not_taken_for_a_silent_device(rig: SimRig, tmp_path: Path) -> None:
+    """Starved for 1.5 s mid-trial (every thread waits for the GIL): the goniometer's reads time
+    out while its samples wait in the pty. That is said as what it is, not as "check power,
+    cable"; the clocks are not fooled by the late arrivals; the trial's last samples, late too,
+    still make it into the trial; what the bridge's ring lost is counted as SEQ gaps."""
+    problems: set[str] = set()
+    starved: list[bool] = []
+
+    def during(protocol: GuidedProtocol, recorder: Recorder) -> None:
+        if recorder.last_problem:
+            problems.add(recorder.last_problem)
+        if protocol.phase == "recording" and protocol.trial_time_s > 1.0 and not starved:
+            _starve(1.5)
+            starved.append(True)
+
+    plan = GuidedPlan(n_trials=1, n_cycles=8, period_s=1.0, rest_s=1.0, countdown_s=1.0)
+    writer = SessionWriter(tmp_path / "s", {"participant_id": "p"})
+    recorder = _record(rig, writer, during, plan)
+    if recorder.last_problem:
+        problems.add(recorder.last_problem)
+    assert starved
+    assert not any("check power" in p for p in problems), problems
+    timeouts = recorder.timeouts()
+    assert timeouts["goniometer"]["silent"] == 0 and timeouts["probe"]["silent"] == 0
+    if recorder.counters().goniometer_timeouts:  # judged by what came after: it was late
+        assert timeouts["goniometer"]["late"] >= 1
+        assert any("starved of CPU" in p for p in problems), problems
+    alignment = recorder.clock_alignment()
+    print(alignment)
+    for device in ("probe", "goniometer"):  # both run at the host's rate: no drift
+        assert abs(alignment[device]["drift_ppm"]) < 50
+    (trial,) = open_session(tmp_path / "s").trials
+    d = trial.delivery
+    assert d is not None
+    for stream in (d.probe, d.goniometer):
+        assert stream.expected is not None and stream.timeouts == 0
+        # Everything the devices numbered in the trial is there or counted as a SEQ gap,
+        # the late ones included: the trial waited for them.
+        assert stream.received + stream.seq_gaps >= stream.expected - 1
+    if trial.lossy:
+        assert {c.code for c in d.causes()} <= {"seq_gaps", "gap"}
+
+
+def test_a_silent_goniometer_is_said_so_and_its_trial_is_lossy(rig: SimRig, tmp_path: Path) -> None:
+    """The adapter stops sampling (cable in) mid-trial, for two reads' time-outs: then, and only
+    then, the driver's "check power, cable" hint is shown, and the trial is lossy with the
+    device timeouts and the gap named."""
+    problems: set[str] = set()
+    state: dict[str, float] = {}
+
+    def during(protocol: GuidedProtocol, recorder: Recorder) -> None:
+        if recorder.last_problem:
+            problems.add(recorder.last_problem)
+        if protocol.phase != "recording":
+            return
+        if "paused" not in state and protocol.trial_time_s > 0.5:
+            rig.pty.pause_sampling()
+            state["paused"] = protocol.trial_time_s
+        elif (
+            "resumed" not in state
+            and "paused" in state
+            and (
+                protocol.trial_time_s > state["paused"] + 1.0
+                and recorder.counters().goniometer_timeouts >= 2
+            )
+        ):
+            rig.pty.resume_sampling()
+            state["resumed"] = protocol.trial_time_s
+
+    plan = GuidedPlan(n_trials=1, n_cycles=8, period_s=1.0, rest_s=1.0, countdown_s=1.0)
+    recorder = _record(rig, SessionWriter(tmp_path / "s", {"participant_id": "p"}), during, plan)
+    assert "resumed" in state
+    assert any("check power" in p for p in problems), problems
+    assert recorder.timeouts()["goniometer"]["silent"] >= 2
+    (trial,) = open_session(tmp_path / "s").trials
+    assert trial.lossy and trial.delivery is not None
+    gonio = trial.delivery.goniometer
+    assert gonio.timeouts >= 2 and gonio.longest_gap_s > 0.9
+    codes = {c.code for c in trial.delivery.causes() if c.stream == "goniometer"}
+    assert {"device_timeouts", "gap"} <= codes
