@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from firmware_py.calibration.delivery import TrialDelivery, suggested_speed
+from firmware_py.calibration.recorder import LiveDelivery
 from hal import usb_wire
 from hal.goniometer import Goniometer, GoniometerConfig
 from hal.lifecycle import Closeable
@@ -62,3 +64,41 @@ def sim_rig(seed: int = 0, speed: float = 1.0, height_px: int = DEFAULT_HEIGHT_P
     gonio_config = GoniometerConfig(pty.path, calibration=pty.core.exact_calibration())
     goniometer = Goniometer(gonio_config, clock_ns=session.host_clock_ns)
     return SimRig(session, probe, goniometer, pty)
+
+
+# Causes that a simulated device falling behind produces (the host reads late, or the bridge
+# cannot render its frames in time: both leave SEQ gaps or a stream that ends early).
+_BEHIND = {"seq_gaps", "missing", "gap"}
+
+
+def speed_advice(speed: float, deliveries: list[TrialDelivery]) -> str | None:
+    """What to change when simulated devices lost data: a lower --speed (from the share they
+    delivered at this one), or at real time a smaller image. None when nothing was lost so."""
+    worst = 1.0
+    for delivery in deliveries:
+        for name, stream in delivery.streams().items():
+            causes = {c.code for c in delivery.causes() if c.stream == name}
+            if stream.lossy() and causes & _BEHIND and stream.expected:
+                worst = min(worst, stream.received / stream.expected)
+    if worst >= 1.0:
+        return None
+    kept = f"they delivered {worst:.0%} of what they numbered"
+    if speed > 1.0:
+        lower = suggested_speed(speed, worst)
+        return (
+            f"the simulated devices could not keep up at --speed {speed:g} ({kept}): use "
+            f"--speed {lower:g} or lower (or a smaller image)"
+        )
+    return f"the simulated devices could not keep up in real time ({kept}): use a smaller image"
+
+
+def live_advice(speed: float, live: dict[str, LiveDelivery]) -> str | None:
+    """The same, live: a stream that delivers short of the tolerance right now."""
+    short = {k: v for k, v in live.items() if v.short}
+    if not short:
+        return None
+    worst = min(v.delivered_fraction for v in short.values())
+    what = ", ".join(f"{k} {v.delivered_fraction:.0%}" for k, v in short.items())
+    if speed > 1.0:
+        return f"delivering {what}: too fast, try --speed {suggested_speed(speed, worst):g}"
+    return f"delivering {what}: the simulated devices cannot keep up"

@@ -17,6 +17,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from firmware_py.calibration.delivery import NOUN
 from firmware_py.calibration.guided import GuidedPlan, GuidedProtocol, Listener
 from firmware_py.calibration.model_store import check_participant_id
 from firmware_py.calibration.recorder import Recorder
@@ -51,7 +52,15 @@ session X times faster than real time (sim only). Real devices: the probe bridge
 Ctrl-C (or SIGTERM) aborts: the trial being recorded is kept, marked aborted, and the session
 is marked incomplete; a kill -9 loses at most the last second (the trial reads as incomplete).
 Read the session with `sonojoint export` or from Python (docs/formats.md).
+
+Every trial counts what each device should have delivered and what it did (the status line
+warns while a device delivers short); a trial that lost more than 5 % of its frames or samples,
+or went 0.25 s without one, is marked lossy in its files, with the cause (disk queue full,
+device drops, SEQ gaps, device timeouts), and `train` skips it. Exit code 3: the session was
+recorded, but a trial is lossy (with --sim, the line says which --speed to use instead).
 """
+
+EXIT_LOSSY = 3
 
 
 def add_parser(subparsers: Any) -> None:
@@ -132,11 +141,13 @@ class _Devices:
         calibration: GoniometerCalibration,
         listener: Listener | None = None,
         extra: dict[str, Any] | None = None,
+        sim_speed: float | None = None,
     ) -> None:
         self.probe, self.goniometer, self.clock_ns = probe, goniometer, clock_ns
         self.calibration = calibration
         self.listener = listener
         self.extra = extra or {}
+        self.sim_speed = sim_speed  # simulated devices: their --speed (for advice on losses)
 
 
 def _open_devices(args: argparse.Namespace, stack: ExitStack) -> _Devices:
@@ -150,7 +161,7 @@ def _open_devices(args: argparse.Namespace, stack: ExitStack) -> _Devices:
         sim = {"simulated": {"seed": args.seed, "speed": speed, "height_px": args.size}}
         return _Devices(
             rig.probe, rig.goniometer, rig.clock_ns, rig.goniometer.calibration,
-            rig.session.on_protocol_event, sim,
+            rig.session.on_protocol_event, sim, sim_speed=speed,
         )  # fmt: skip
     if args.speed is not None:
         raise InputError("--speed needs --sim: real devices only run in real time")
@@ -186,7 +197,22 @@ def _interrupt_on_sigterm() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-def _status(protocol: GuidedProtocol, recorder: Recorder) -> tuple[str, object]:
+def _warning(recorder: Recorder, sim_speed: float | None) -> str:
+    """A stream delivering short of the tolerance right now, or a device problem ('' if none)."""
+    if sim_speed is not None:
+        from ..sim_recording import live_advice
+
+        advice = live_advice(sim_speed, recorder.live())
+        if advice:
+            return advice
+    short = [f"{k} delivering {v.delivered_fraction:.0%} of its {NOUN[k]}"
+             for k, v in recorder.live().items() if v.short]  # fmt: skip
+    return "; ".join(short) or (recorder.last_problem or "")
+
+
+def _status(
+    protocol: GuidedProtocol, recorder: Recorder, sim_speed: float | None = None
+) -> tuple[str, object]:
     p = protocol.plan
     left = protocol.time_left_s
     clock = f"{int(left // 60)}:{int(left % 60):02d} left"
@@ -206,10 +232,9 @@ def _status(protocol: GuidedProtocol, recorder: Recorder) -> tuple[str, object]:
     else:
         text = str(phase)
     c = recorder.counters()
-    return f"{text} | {clock} | {c.frames_written} frames, {c.angles_written} angles", (
-        phase,
-        protocol.trial_index,
-    )
+    warning = _warning(recorder, sim_speed)
+    line = f"{text} | {clock} | {c.frames_written} frames, {c.angles_written} angles"
+    return line + (f" | {warning}" if warning else ""), (phase, protocol.trial_index, warning)
 
 
 def _drive(
@@ -251,8 +276,9 @@ def run(args: argparse.Namespace) -> int:
         try:
             with _interrupt_on_sigterm():
                 recorder.start()
-                show = lambda: status.show(*_status(protocol, recorder))  # noqa: E731
+                show = lambda: status.show(*_status(protocol, recorder, devices.sim_speed))  # noqa: E731
                 _drive(protocol, recorder, poll_s, show)
+                recorder.flush(timeout_s=10.0)  # the last trial's late samples, then its account
                 recorder.stop()
                 writer.close(complete=True)
         except (KeyboardInterrupt, DeviceError):
@@ -262,8 +288,7 @@ def run(args: argparse.Namespace) -> int:
         finally:
             recorder.stop()
     status.done()
-    _summary(args.outdir)
-    return 0
+    return _summary(args.outdir, devices.sim_speed)
 
 
 def _info(device: ProbeSource | AngleSource) -> dict[str, Any]:
@@ -284,10 +309,27 @@ def _abandon(protocol: GuidedProtocol, recorder: Recorder, writer: SessionWriter
         writer.close(complete=False)
 
 
-def _summary(outdir: Path) -> None:
+def _summary(outdir: Path, sim_speed: float | None) -> int:
+    """What was written, trial by trial, with what each lost; EXIT_LOSSY if a trial is lossy."""
     session = open_session(outdir)
     state = "complete" if session.complete else "incomplete"
     print(f"wrote {outdir} ({state}): {len(session.trials)} recordings")
+    lossy = []
     for t in session.trials:
-        print(f"  {t.name}: {t.status}, {t.n_frames} frames, {len(t.angles)} goniometer samples")
+        account = t.delivery.summary() if t.delivery is not None else ""
+        print(f"  {t.name}: {t.status}, {account}")
+        if t.lossy and t.status == "complete":
+            lossy.append(t)
+    code = 0
+    if lossy:
+        names = ", ".join(t.name for t in lossy)
+        print(f"{len(lossy)} of {len(session.trials)} trials lossy ({names}): train skips them")
+        if sim_speed is not None:
+            from ..sim_recording import speed_advice
+
+            advice = speed_advice(sim_speed, [t.delivery for t in lossy if t.delivery])
+            if advice:
+                print(advice)
+        code = EXIT_LOSSY
     sys.stdout.flush()
+    return code
