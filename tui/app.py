@@ -152,13 +152,17 @@ class CalibrationApp(App[int]):
     def complete_trials(self) -> list[Any]:
         """The recorded session's complete trials, in recording order (as `sonojoint train`
         chooses them: `session_training.usable_trials`)."""
+        return self.usable_trials()[0]
+
+    def usable_trials(self) -> tuple[list[Any], list[str]]:
+        """The trials to train on, and a note for each one skipped (redone, aborted, lossy:
+        what it lost and why); raises, naming each, when none is left."""
         from firmware_py.calibration.session_file import open_session
         from firmware_py.calibration.session_training import usable_trials
 
         if self.state.session_path is None:
             raise InputError("nothing recorded yet")
-        trials, _skipped = usable_trials([open_session(self.state.session_path)])
-        return trials
+        return usable_trials([open_session(self.state.session_path)])
 
     def train(self, recordings: list[Any], progress: Callable[[int], None] | None = None) -> Any:
         from firmware_py.calibration.training import train

@@ -67,7 +67,8 @@ async def test_a_session_without_a_complete_trial_is_said_so_on_screen(tmp_path:
         while "Training failed" not in screen_text(app):
             assert time.monotonic() < deadline, screen_text(app)
             await pilot.pause(0.1)
-        assert "no complete trial to train on" in " ".join(screen_text(app).split())
+        text = " ".join(screen_text(app).split())
+        assert "no trial to train on" in text and "trial1 (aborted" in text  # each, and why
         assert app.is_running  # a failed worker is shown, it does not end the app
 
 

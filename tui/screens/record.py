@@ -6,6 +6,12 @@ at their scheduled instants however late the timer runs. The protocol's events o
 the trials of the `SessionWriter`; the recorder's worker threads write the samples of an open
 trial and keep the live buffers the timer reads (newest angle, newest frame). The plot shows
 the last 8 s of the measured angle against the target, and the next 4 s of the target ahead.
+
+What each trial lost is shown as it ends (the recorder's account: frames and samples expected
+and received, and a lossy trial's causes, with a lower --speed to use when simulated devices
+could not keep up), and while recording a device that delivers short is named in red. Widgets
+are only updated when their text changes, and without a new layout where their size is fixed:
+at 20 Hz the redraws were most of this process's CPU, which the simulated devices need.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from textual.containers import Horizontal, Vertical
 from textual.widgets import Footer, Header, ProgressBar, Static
 from textual.worker import Worker, WorkerState
 
+from firmware_py.calibration.delivery import NOUN
 from firmware_py.calibration.guided import GuidedPlan, GuidedProtocol, ProtocolEvent
 from hal.errors import SonojointError
 
@@ -32,6 +39,10 @@ PAST_S = 8.0  # measured angle shown this far back
 AHEAD_S = 4.0  # target shown this far ahead (one cycle: the participant sees what comes)
 TRACE_POINTS = 1024  # (trial time, angle) pairs kept for the plot: 10 s at TRACE_PER_TICK
 TRACE_PER_TICK = 5  # samples added to the plot per 20 Hz tick (the goniometer gives 50+)
+# The plot and the values are redrawn every this many ticks (10 Hz: smooth for a 4 s sine); a
+# redraw costs this process far more than driving the protocol, and the simulated devices
+# share its CPU.
+REDRAW_EVERY = 2
 
 
 def plan_of(options: Any) -> GuidedPlan:
@@ -70,6 +81,12 @@ class RecordScreen(StepScreen):
         self.writer: Any = None
         self.trace: deque[tuple[float, float]] = deque(maxlen=TRACE_POINTS)
         self._last_sample_s = -math.inf  # host time of the newest sample in `trace`
+        self._shown: dict[str, str] = {}  # each Static's text as last shown
+        self._progress = -1.0
+        self._instructions = ""  # the message's first part; trial accounts follow it
+        self.accounts: list[str] = []  # one line per trial ended: what it delivered, or lost
+        self._accounted = 0  # trials of the recorder's list shown so far
+        self._ticks = 0
 
     def compose(self) -> ComposeResult:
         yield Header()
@@ -85,7 +102,7 @@ class RecordScreen(StepScreen):
     def on_mount(self) -> None:
         super().on_mount()
         self.plan = plan_of(self.options)
-        self.query_one("#message", Static).update(
+        self._set_message(
             f"{self.plan.n_trials} trials of {self.plan.n_cycles} cycles "
             f"({_clock(self.plan.total_s)} with rests). Follow the yellow line with the wrist. "
             "Space starts."
@@ -95,6 +112,16 @@ class RecordScreen(StepScreen):
             self.set_interval(1 / 20, self._tick)
 
     # -- showing ----------------------------------------------------------------------------
+
+    def _text(self, selector: str, text: str, layout: bool = False) -> None:
+        """Update a Static only if its text changed (a layout only where its size may)."""
+        if self._shown.get(selector) != text:
+            self._shown[selector] = text
+            self.query_one(selector, Static).update(text, layout=layout)
+
+    def _set_message(self, instructions: str) -> None:
+        self._instructions = instructions
+        self._text("#message", "\n".join([instructions, *self.accounts]), layout=True)
 
     def _show_idle(self) -> None:
         """Before the start: trial 1's first cycles, as the participant will see them."""
@@ -109,7 +136,8 @@ class RecordScreen(StepScreen):
         )
         self.query_one("#values", Static).update("target   -\nmeasured -")
 
-    def _show(self, p: GuidedProtocol, now_angle: float | None) -> None:
+    def _show(self, p: GuidedProtocol, now_angle: float | None, redraw: bool = True) -> None:
+        """The status line and progress; with `redraw`, the plot and the values too."""
         phase = p.phase or "ready"
         trial_t = p.trial_time_s
         cycle = f"{p.cycle_index + 1}/{self.plan.n_cycles}" if phase == "recording" else "-"
@@ -120,12 +148,18 @@ class RecordScreen(StepScreen):
             "done": "[b green]all trials recorded[/]",
             "aborted": "[b red]aborted[/]",
         }.get(phase, phase)
-        self.query_one("#status", Static).update(
+        self._text(
+            "#status",
             f"trial {p.trial_index + 1}/{self.plan.n_trials}   cycle {cycle}   {what}   "
-            f"time left {_clock(p.time_left_s)}   redos {p.redos}"
+            f"time left {_clock(p.time_left_s)}   redos {p.redos}",
         )
         done = self.plan.total_s - p.time_left_s
-        self.query_one(ProgressBar).update(progress=100 * done / max(self.plan.total_s, 1e-9))
+        progress = float(round(100 * done / max(self.plan.total_s, 1e-9)))
+        if progress != self._progress:
+            self._progress = progress
+            self.query_one(ProgressBar).update(progress=progress)
+        if not redraw:
+            return
         target = p.target
         t = np.linspace(trial_t - PAST_S, trial_t + AHEAD_S, 241)
         series = [Series("target", t - trial_t, target.target_deg(t), "yellow")]
@@ -142,11 +176,44 @@ class RecordScreen(StepScreen):
             lines += [f"frames   {c.frames_written}", f"samples  {c.angles_written}"]
             if c.dropped:
                 lines.append(f"[red]dropped  {c.dropped}[/]")
+            if p.phase == "recording":  # a device delivering short of the tolerance, now
+                for kind, live in feed.live().items():
+                    if live.short:
+                        share = f"{live.delivered_fraction:.0%}"
+                        lines.append(f"[b red]{kind} {share} of its {NOUN[kind]}[/]")
+            if c.trials_lossy:
+                lines.append(f"[b red]lossy trials {c.trials_lossy}[/]")
             if feed.error:  # a device or the disk failed for good: say so, loudly
                 lines.append(f"[b red]{feed.error}[/]")
             elif feed.last_problem:
                 lines.append(f"[yellow]{feed.last_problem}[/]")
-        self.query_one("#values", Static).update("\n".join(lines))
+            self._account(feed)
+        self._text("#values", "\n".join(lines))
+
+    def _account(self, feed: Any) -> None:
+        """A line for each trial the recorder closed since: what it delivered, or what it lost
+        and why (with simulated devices that fell behind, the --speed to use instead)."""
+        deliveries = feed.deliveries()
+        if len(deliveries) <= self._accounted:
+            return
+        for name, delivery in deliveries[self._accounted :]:
+            if delivery.lossy:
+                line = f"[b red]{name} is lossy[/] (training skips it): {delivery.summary()}"
+                advice = self._speed_advice([delivery])
+                self.accounts.append(line + (f". [b]{advice}[/]" if advice else ""))
+            else:
+                self.accounts.append(f"{name}: {delivery.summary()}")
+        self._accounted = len(deliveries)
+        self.accounts = self.accounts[-3:]  # the newest, as many as fit under the plot
+        self._set_message(self._instructions)
+
+    def _speed_advice(self, deliveries: list[Any]) -> str | None:
+        rig = self.state.rig
+        if rig is None or not rig.simulated:
+            return None
+        from sonojoint.sim_recording import speed_advice
+
+        return speed_advice(self.options.speed, deliveries)
 
     # -- driving ----------------------------------------------------------------------------
 
@@ -166,7 +233,9 @@ class RecordScreen(StepScreen):
         self.protocol.add_listener(self._on_event)
         self.protocol.update(rig.now_s())
         where = self.writer.root.relative_to(self.wizard.store_root())
-        self.query_one("#message", Static).update(
+        self._accounted = len(feed.deliveries())  # an earlier session's trials are not this one's
+        self.accounts = []
+        self._set_message(
             f"Recording to {where} in the store. r redoes the trial, a aborts the session."
         )
 
@@ -197,7 +266,8 @@ class RecordScreen(StepScreen):
                     for host_s, a in new[::-1][::step][::-1]:
                         self.trace.append((host_s - start_s, a))
                 self._last_sample_s = float(samples[-1, 0])
-        self._show(p, angle)
+        self._ticks += 1
+        self._show(p, angle, redraw=self._ticks % REDRAW_EVERY == 0)
 
     def finish(self) -> None:
         """The session ended (all trials, or aborted): close the file in a worker thread (the
@@ -208,14 +278,16 @@ class RecordScreen(StepScreen):
         complete = self.protocol is not None and self.protocol.phase == "done"
         if self.protocol is not None:
             self._show(self.protocol, None)
-        self.query_one("#message", Static).update("Closing the session...")
+        self._set_message("Closing the session...")
         self.run_worker(lambda: self._close(writer, complete), thread=True, name="close-session",
                         exit_on_error=False)  # fmt: skip
 
     def _close(self, writer: Any, complete: bool) -> Any:
-        """Worker thread: detach the writer (in stream order), wait for the disk, close."""
+        """Worker thread: let the last trial take in its late samples and its account, detach
+        the writer (in stream order), wait for the disk, close."""
         feed = self.wizard.feed
         if feed is not None:
+            feed.flush(timeout_s=10.0)
             writer.update_metadata({"clock_alignment": feed.clock_alignment()})
             feed.set_writer(None)
             feed.flush()
@@ -230,7 +302,10 @@ class RecordScreen(StepScreen):
             self.state.session_path = writer.root
             self.state.report = None
             done = self.protocol is not None and self.protocol.phase == "done"
-            self.query_one("#message", Static).update(
+            feed = self.wizard.feed
+            if feed is not None:
+                self._account(feed)  # the last trial's account, now that it closed
+            self._set_message(
                 f"Session saved in {writer.root}. "
                 + (
                     "Enter trains on it."
@@ -239,9 +314,7 @@ class RecordScreen(StepScreen):
                 )
             )
         elif event.state is WorkerState.ERROR:
-            self.query_one("#message", Static).update(
-                f"[b red]Could not close the session:[/] {event.worker.error}"
-            )
+            self._set_message(f"[b red]Could not close the session:[/] {event.worker.error}")
 
     def action_redo(self) -> None:
         if self.protocol is None or self.writer is None:

@@ -53,6 +53,7 @@ class TrainScreen(StepScreen):
         self._cancelled = False  # set by the UI thread; the training thread stops at the next frame
         self._ticker: Timer | None = None  # the progress bar's timer while training runs
         self._training = False
+        self.skipped: list[str] = []  # the trials not trained on, and why
 
     def compose(self) -> ComposeResult:
         yield Header()
@@ -86,8 +87,8 @@ class TrainScreen(StepScreen):
         self.frames_done += n
 
     def _train(self) -> Any:
-        """Worker thread: read the session's complete trials and train on them."""
-        recordings = self.wizard.complete_trials()
+        """Worker thread: read the session's usable trials and train on them."""
+        recordings, self.skipped = self.wizard.usable_trials()
         self.frames_total = max(1, 2 * sum(r.n_frames for r in recordings))
         return self.wizard.train(recordings, progress=self._on_frames)
 
@@ -153,6 +154,8 @@ class TrainScreen(StepScreen):
             verdict = f"[b green]Model accepted[/]: {stream}. s saves it and goes live."
         else:
             verdict = f"[b red]Model refused[/]: {report.refusal}. ({stream}) r records again."
+        if self.skipped:  # trained without them: say which, and why
+            verdict += "\n[yellow]Not trained on:[/] " + "; ".join(self.skipped)
         self.query_one("#verdict", Static).update(verdict)
 
     def stop_workers(self) -> None:
