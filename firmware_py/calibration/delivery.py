@@ -174,6 +174,7 @@ def _causes(name: str, s: StreamDelivery) -> list[Cause]:
     rejected = min(s.rejected, gaps)
     never = gaps - rejected
     edges = max(0, s.lost - queue - gaps)
+    edges = 0 if edges <= 1 else edges  # `expected` is a rounded duration x rate
     if queue:
         out.append(Cause("disk_queue_full", name, queue,
                          f"disk queue full: {_n(queue, name)} reached the host but not the "

@@ -236,7 +236,9 @@ class Recorder:
         self._probe_clock = ClockAligner()
         self._gonio_clock = ClockAligner()
         self._watch = {k: _Watch(k, read_timeout_s) for k in STREAMS}
-        self._unsent_drops: dict[str, list[tuple[int, int]]] = {k: [] for k in STREAMS}
+        # Per stream, what the queue refused and not told to the disk thread yet: (first and
+        # last host ns when taken, how many).
+        self._unsent_drops: dict[str, list[tuple[int, int, int]]] = {k: [] for k in STREAMS}
         self._lock = threading.Lock()  # counters and the error message
         self._n = dict.fromkeys(
             ("frames", "angles", "frames_written", "angles_written", "dropped",
@@ -413,7 +415,7 @@ class Recorder:
             if self._error is None:
                 self._error = message
 
-    def _offer(self, kind: str, item: Any, n: int, at_ns: int) -> bool:
+    def _offer(self, kind: str, item: Any, n: int, at_ns: tuple[int, int]) -> bool:
         """Queue samples for the disk thread unless it is too far behind (then drop, count:
         which samples, by when they were taken, goes to the disk thread once it has room)."""
         if self._writer is None:
@@ -421,7 +423,7 @@ class Recorder:
         stream = "probe" if kind == "frame" else "goniometer"
         if self._queue.qsize() >= self.queue_limit:
             self._count("dropped", n)
-            self._unsent_drops[stream].append((at_ns, n))
+            self._unsent_drops[stream].append((*at_ns, n))
             return False
         self._send_drops(stream)
         self._queue.put((kind, item))
@@ -494,7 +496,7 @@ class Recorder:
             at = self._host_ns(self._probe_clock, device_s, arrival)
             self._judge("probe", self._watch["probe"].on_samples(seq, device_s, arrival, at))
             at_ns = int(at[0])
-            self._offer("frame", (at_ns, frame), 1, at_ns)
+            self._offer("frame", (at_ns, frame), 1, (at_ns, at_ns))
 
     def _run_goniometer(self) -> None:
         gonio = self.goniometer
@@ -525,7 +527,8 @@ class Recorder:
             at = self._host_ns(self._gonio_clock, device_s, arrival)
             verdict = self._watch["goniometer"].on_samples(seq, device_s, arrival, at)
             self._judge("goniometer", verdict)
-            self._offer("angles", _Batch(at, seq, arrival, device_s, samples), n, int(at[0]))
+            batch = _Batch(at, seq, arrival, device_s, samples)
+            self._offer("angles", batch, n, (int(at[0]), int(at[-1])))
 
     # -- disk thread ------------------------------------------------------------------------
 
@@ -682,20 +685,32 @@ class _Tally:
 
     def __init__(self, kind: str, start_ns: int, seq_before: int | None) -> None:
         self.modulus = SEQ_MODULUS[kind]
+        self.start_ns = start_ns
         self.received = 0
-        self.seq_gaps = 0
+        self.seq_gaps = 0  # between the rows written
         self.queue_dropped = 0
         # The SEQ of the sample seen just before the trial, and just after it: the samples lost
-        # at its edges are SEQ gaps too.
-        self.last_seq: int | None = seq_before
+        # at its edges show as the steps from those to the first and last rows written.
+        self.seq_before = seq_before
         self.seq_after: int | None = None
+        self.edge_steps = [0, 0]  # SEQ numbers skipped before the first row, after the last
+        self.last_seq: int | None = None
+        self.first_at_ns: int | None = None
         self.last_at_ns = start_ns
         self.longest_gap_ns = 0
         self.max_late_ns = 0
 
+    def _step(self, a: int, b: int) -> int:
+        step = (b - a) % self.modulus
+        return step - 1 if 1 <= step < self.modulus // 2 else 0
+
     def add(self, at_ns: IntArray, seq: IntArray, arrival_ns: IntArray) -> None:
         if not len(at_ns):
             return
+        if self.first_at_ns is None:
+            self.first_at_ns = int(at_ns[0])
+            if self.seq_before is not None:
+                self.edge_steps[0] = self._step(self.seq_before, int(seq[0]))
         self.received += len(at_ns)
         seqs = seq if self.last_seq is None else np.concatenate([[self.last_seq], seq])
         steps = np.diff(seqs) % self.modulus
@@ -713,14 +728,19 @@ class _Tally:
         rate_hz, source = rate
         last_gap = end_ns - self.last_at_ns
         if self.seq_after is not None and self.last_seq is not None:
-            step = (self.seq_after - self.last_seq) % self.modulus
-            if 1 <= step < self.modulus // 2:
-                self.seq_gaps += step - 1
-            self.seq_after = None
+            self.edge_steps[1] = self._step(self.last_seq, self.seq_after)
+        gaps = self.seq_gaps
+        if rate_hz is not None and self.first_at_ns is not None:
+            # An edge step also spans samples taken outside the trial (the one seen before it
+            # may be long before, if the queue dropped those between): only as many as the
+            # device took between the trial's edge and the first (last) row count.
+            head = (self.first_at_ns - self.start_ns) * 1e-9 * rate_hz
+            tail = (end_ns - self.last_at_ns) * 1e-9 * rate_hz
+            gaps += min(self.edge_steps[0], round(head)) + min(self.edge_steps[1], round(tail))
         return StreamDelivery(
             rate_hz=rate_hz, rate_source=source,
             expected=None if rate_hz is None else round(duration_s * rate_hz),
-            received=self.received, seq_gaps=self.seq_gaps, queue_dropped=self.queue_dropped,
+            received=self.received, seq_gaps=gaps, queue_dropped=self.queue_dropped,
             rejected=rejected, timeouts=timeouts, late_timeouts=late_timeouts,
             longest_gap_s=max(self.longest_gap_ns, last_gap) * 1e-9,
             max_late_s=self.max_late_ns * 1e-9,
@@ -773,11 +793,12 @@ class _DiskState:
             back.popleft()
 
     def _after_end(self, stream: str, at_ns: IntArray, seq: IntArray) -> None:
-        """While the trial waits to close: the first SEQ seen after its end."""
+        """The first SEQ seen after the open trial's end (before or after the protocol said it
+        ended): with the last one written, it shows what the trial lost at its end."""
         tally = self.tally.get(stream)
-        if self.closing is None or tally is None or tally.seq_after is not None:
+        if not self.open or self.window is None or tally is None or tally.seq_after is not None:
             return
-        after = np.flatnonzero(at_ns >= self.closing[1])
+        after = np.flatnonzero(at_ns >= self.window[1])
         if len(after):
             tally.seq_after = int(seq[after[0]])
 
@@ -826,10 +847,18 @@ class _DiskState:
         self.writer.add_angles(batch.samples)
         self.tally["goniometer"].add(batch.at_ns, batch.seq, batch.arrival_ns)
 
-    def dropped(self, stream: str, drops: list[tuple[int, int]]) -> None:
-        tally = self.tally.get(stream)
-        if tally is not None:
-            tally.queue_dropped += sum(n for at_ns, n in drops if self._inside(at_ns))
+    def dropped(self, stream: str, drops: list[tuple[int, int, int]]) -> None:
+        """Samples the queue refused: those taken inside the open trial count against it (of a
+        batch that straddles its edge, the share inside)."""
+        tally, w = self.tally.get(stream), self.window
+        if tally is None or w is None:
+            return
+        for first, last, n in drops:
+            if last <= first:
+                tally.queue_dropped += n if w[0] <= first < w[1] else 0
+            else:
+                overlap = min(last, w[1]) - max(first, w[0])
+                tally.queue_dropped += round(n * max(0, overlap) / (last - first))
 
     def begin(
         self, index: int, target: TrialTarget, start_ns: int, snapshot: dict[str, int]
@@ -874,6 +903,9 @@ class _DiskState:
             return
         start, planned_end = self.window
         end = planned_end if end_ns is None else max(start, min(planned_end, end_ns))
+        if end != planned_end:  # cut short: what came after it was written, its edge is moot
+            for tally in self.tally.values():
+                tally.seq_after = None
         self.window = (start, end)
         self.closing = (status, end)
 
