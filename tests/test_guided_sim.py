@@ -12,6 +12,7 @@ from firmware_py.calibration.guided import GuidedPlan, GuidedProtocol
 from hal import usb_wire
 from hal.goniometer import Goniometer, GoniometerConfig
 from hal.telemed import TelemedConfig, TelemedProbe
+from hal.types import AngleSample
 from sim_devices.clock import ScaledClock
 from sim_devices.follower import GuidedWrist
 from sim_devices.participant import Participant, ParticipantConfig
@@ -110,3 +111,37 @@ def test_a_goniometer_fifo_overrun_shows_as_drops() -> None:
         g.stop()
     assert lost >= 250 and core.lost_overrun == lost
     assert g.health.drops == lost and g.health.samples == core.sent
+
+
+def _read_for(g: Goniometer, seconds: float) -> list[AngleSample]:
+    got: list[AngleSample] = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        got += g.read_available(1.0)
+    return got
+
+
+def test_a_pty_adapter_held_up_loses_nothing_and_one_not_read_overruns_its_fifo() -> None:
+    """The adapter's FIFO (256 frames) behind the pty: a simulator thread held up 0.4 s (a
+    starved process) sends what it sampled meanwhile, late, and loses nothing; a host that
+    does not read for 2 s (the pty's 20 KiB and the FIFO fill up) loses samples to the
+    overrun, and each shows as a SEQ gap."""
+    session = SimulatedSession(0, phantom=phantom_config(0, height_px=32), prepare=False)
+    pty = session.goniometer_pty(max_backlog_samples=256)
+    config = GoniometerConfig(pty.path, calibration=pty.core.exact_calibration())
+    try:
+        with Goniometer(config) as g:
+            g.start()
+            got = _read_for(g, 0.2)
+            pty.stall(0.4)
+            got += _read_for(g, 0.4)
+            assert g.health.drops == 0 and pty.core.lost_overrun == 0
+            steps = np.diff([s.device_time_s for s in got])
+            assert np.max(steps) < 0.0011  # no hole in the adapter's own clock either
+            time.sleep(2.0)  # the host looks away
+            got += _read_for(g, 0.5)
+            g.stop()
+    finally:
+        pty.close()
+    assert pty.core.lost_overrun > 300  # 2000 sampled, about 1460 fit in the pty and FIFO
+    assert g.health.drops == pty.core.lost_overrun

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -56,7 +57,9 @@ class OnSessionClock:
         return self.trial.frames()
 
 
-FAST = ["--sim", "--speed", "5", "--countdown-s", "0.5", "--rest-s", "1"]
+# 3x real time: what the simulated devices hold on a loaded 2-core machine with small frames
+# (at 5x, a load of 10-12 made the bridge lose frames and the round trip's trials lossy).
+FAST = ["--sim", "--speed", "3", "--countdown-s", "0.5", "--rest-s", "1"]
 
 
 def _rows(path: Path) -> int:
@@ -101,8 +104,10 @@ def test_kill_9_or_sigterm_mid_trial_leave_readable_incomplete_sessions(tmp_path
     (trial,) = session.trials
     assert trial.status == "incomplete"
     # Everything up to the last flushed chunk: at least the rows seen before the kill (two
-    # chunks of a second), and every frame the index lists has its pixels.
-    assert trial.n_frames >= 120
+    # chunks of a second), and every frame the index lists has its pixels. A frame the bridge
+    # lost on a loaded machine was never a row: it shows as a SEQ gap.
+    gaps = int(np.sum(np.diff(trial.frame_seq) - 1))
+    assert trial.n_frames + gaps >= 120
     frames = list(trial.frames())
     assert len(frames) == trial.n_frames and frames[0].shape == (48, 72)
     assert int(np.ptp(frames[-1])) > 0  # an image, not zeros
@@ -127,10 +132,14 @@ def test_record_export_evaluate_round_trip(
     argv = ["record", str(session_dir), *FAST, "--size", "96", "--trials", "2", "--cycles", "3"]
     argv += ["--period-s", "2"]
     assert main([*argv, "--participant", "P42", "--seed", "3"]) == 0
-    assert "(complete)" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "(complete)" in out and "LOSSY" not in out
+    # Each trial's account: 6 s at the 63 Hz and 1000 Hz the devices were measured at.
+    assert re.search(r"trial1: complete, 37\d of 378 frames, \d+ of 6000 samples", out), out
     session = open_session(session_dir)
     assert session.complete and session.metadata["participant_id"] == "P42"
-    assert session.metadata["simulated"]["speed"] == 5.0
+    assert session.metadata["simulated"]["speed"] == 3.0
+    assert not any(t.lossy for t in session.trials)
     assert main(["export", str(session_dir), str(clips)]) == 0
     assert sorted(p.name for p in clips.iterdir()) == [
         "trial1.csv", "trial1.mkv", "trial2.csv", "trial2.mkv",
@@ -193,3 +202,33 @@ def test_help_explains_the_options(capsys: pytest.CaptureFixture[str]) -> None:
         main(["record", "--help"])
     text = capsys.readouterr().out
     assert "--speed" in text and "incomplete" in text and "docs/formats.md" in text
+    assert "lossy" in text and "Exit code 3" in text
+
+
+def test_a_speed_the_simulated_devices_cannot_hold_ends_lossy_with_a_lower_one_named(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """At 20x with 256 px frames the bridge would render 1260 frames a second (seconds of CPU
+    for each one of wall time): it cannot, its ring buffer overwrites what was not read, and
+    the trial is lossy with that cause. The session is written, `record` says which --speed to
+    use and exits 3, and `train` names the trial and what it lost."""
+    out_dir = tmp_path / "s"
+    argv = ["record", str(out_dir), "--sim", "--speed", "20", "--size", "256", "--trials", "1"]
+    argv += ["--cycles", "4", "--countdown-s", "1", "--participant", "P7"]
+    assert main(argv) == 3
+    out = capsys.readouterr().out
+    assert "trial1: complete, LOSSY:" in out and "SEQ gaps:" in out
+    assert "1 of 1 trials lossy (trial1): train skips them" in out
+    advice = re.search(r"not keep up at --speed 20 \(.*\): use --speed ([\d.]+) or lower", out)
+    assert advice is not None and 1.0 <= float(advice.group(1)) < 20.0, out
+    (trial,) = open_session(out_dir).trials
+    assert trial.status == "complete" and trial.lossy
+    doc = json.loads((trial.folder / "trial.json").read_text())
+    probe = doc["delivery"]["probe"]
+    assert probe["expected"] == 16 * 63 and probe["received"] < 0.95 * probe["expected"]
+    assert probe["received"] + probe["seq_gaps"] >= probe["expected"] - 1  # all counted
+    causes = doc["delivery"]["causes"]
+    assert any(c["code"] == "seq_gaps" and c["stream"] == "probe" for c in causes)
+    store = tmp_path / "store"
+    line = _error(capsys, ["train", str(out_dir), "--store", str(store), "--max-points", "50"])
+    assert "no trial to train on" in line and "s/trial1 (LOSSY:" in line and "SEQ gaps" in line

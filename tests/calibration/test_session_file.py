@@ -175,3 +175,79 @@ def test_damaged_metadata_or_pixels_are_a_reason_or_an_empty_trial(tmp_path: Pat
     (root / "session.json").write_text(json.dumps(doc))
     with pytest.raises(SessionFileError, match="metadata is not a JSON object"):
         open_session(root)
+
+
+def _plan_of(seconds: float) -> TrialTarget:
+    """A trial target as long as `seconds` (1 s cycles)."""
+    return GuidedPlan(n_trials=1, n_cycles=round(seconds), period_s=1.0, drop_first=0,
+                      drop_last=0).trial(0)  # fmt: skip
+
+
+def test_a_trial_that_lost_frames_reads_back_lossy_with_its_files_counting_them(
+    tmp_path: Path,
+) -> None:
+    """A session written without a recorder's account (an older one): what it lost is counted
+    from its files when read, so it is not taken for a complete trial."""
+    root = tmp_path / "s"
+    with SessionWriter(root, metadata()) as writer:
+        writer.begin_trial(0, _plan_of(4.0), start_host_ns=OFFSET_NS)
+        for k in range(round(4 * FPS)):
+            if k % 3 != 2:  # every third frame lost on the way (its SEQ number skipped)
+                writer.add_frame(frame(k))
+            for n in range(round(k / FPS * 1000), round((k + 1) / FPS * 1000)):
+                writer.add_angle(angle(n))
+        writer.end_trial("complete")
+    (trial,) = open_session(root).trials
+    assert trial.status == "complete" and trial.lossy
+    d = trial.delivery
+    assert d is not None and d.source == "files"
+    assert d.probe.rate_hz == pytest.approx(FPS) and d.probe.expected == 200
+    assert d.probe.received == 134 and d.probe.seq_gaps == 66
+    assert not d.goniometer.lossy() and d.goniometer.received == 4000
+    assert [c.code for c in d.causes()] == ["seq_gaps"]
+    assert "134 of 200 frames" in d.summary() and "SEQ gaps: 66 probe frames" in d.summary()
+
+
+def test_the_recorders_account_and_clock_map_are_written_and_read_back(tmp_path: Path) -> None:
+    from firmware_py.calibration.delivery import StreamDelivery, TrialDelivery
+
+    probe = StreamDelivery(50.0, "measured", 150, 100, seq_gaps=20, queue_dropped=30)
+    gonio = StreamDelivery(1000.0, "measured", 3000, 3000, longest_gap_s=0.001)
+    account = TrialDelivery(3.0, probe, gonio)
+    # The map that cut the trial: the device clock 5 s behind the host, 10 ppm slow.
+    clock = {"device_ref_s": 0.0, "offset_s": 5.0, "drift_ppm": 10.0}
+    root = tmp_path / "s"
+    with SessionWriter(root, metadata()) as writer:
+        writer.begin_trial(0, target(), start_host_ns=OFFSET_NS)
+        write(writer, 3.0)
+        writer.end_trial("complete", account, {"probe": clock, "goniometer": clock})
+    doc = json.loads((root / "trial-000" / "trial.json").read_text())
+    assert doc["lossy"] is True and doc["delivery"]["source"] == "recorder"
+    assert doc["delivery"]["probe"]["expected"] == 150 and doc["delivery"]["probe"]["lost"] == 50
+    codes = [c["code"] for c in doc["delivery"]["causes"]]
+    assert codes == ["disk_queue_full", "missing"]  # 30 in the queue, 20 more at the edges
+    summary = json.loads((root / "session.json").read_text())["metadata"]["delivery"]
+    assert summary["lossy_trials"] == ["trial1"]
+    assert summary["trials"][0]["frames"] == [100, 150]
+    (trial,) = open_session(root).trials
+    assert trial.lossy and trial.delivery is not None and trial.delivery.source == "recorder"
+    assert trial.delivery.probe.queue_dropped == 30
+    # The stored map places the samples: device time + 5 s + 10 ppm, never after arrival.
+    k = np.arange(150)
+    np.testing.assert_allclose(trial.t_s, k / FPS + 10e-6 * k / FPS, atol=1e-9)
+
+
+def test_a_malformed_account_is_refused_with_the_file_named(tmp_path: Path) -> None:
+    root = tmp_path / "s"
+    with SessionWriter(root, metadata()) as writer:
+        writer.begin_trial(0, target(), start_host_ns=OFFSET_NS)
+        write(writer, 1.0)
+        writer.end_trial("complete")
+    path = root / "trial-000" / "trial.json"
+    doc = json.loads(path.read_text())
+    path.write_text(json.dumps({**doc, "delivery": {"duration_s": 1.0}}))
+    with pytest.raises(SessionFileError, match=r"trial-000/trial.json: malformed delivery"):
+        open_session(root)
+    path.write_text(json.dumps({**doc, "clock_map": {"probe": {}}}))
+    with pytest.raises(SessionFileError, match=r"trial.json: malformed clock_map"):
+        open_session(root)

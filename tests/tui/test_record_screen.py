@@ -21,6 +21,8 @@ from tui.app import CalibrationApp
 from tui.screens.record import RecordScreen
 from tui.state import WizardOptions
 
+from .snapshot import screen_text
+
 pytestmark = pytest.mark.asyncio
 
 
@@ -90,3 +92,31 @@ async def test_quitting_mid_trial_leaves_a_readable_incomplete_session(tmp_path:
     assert not session.complete
     (only,) = session.trials
     assert only.status == "aborted" and only.n_frames > 100
+
+
+async def test_a_lossy_trial_is_shown_with_its_cause_and_the_speed_to_use(tmp_path: Path) -> None:
+    """20x real time with 256 px frames is more than the simulated bridge can render: the
+    trial's account, shown when it closes, says it is lossy, why (SEQ gaps), and which --speed
+    to use; the train step then names it as the trial it could not use."""
+    options = WizardOptions(sim=True, speed=20.0, store=tmp_path, trials=1, cycles=4,
+                            countdown_s=1.0, sim_height_px=256)  # fmt: skip
+    app = CalibrationApp(options, start_at=3)
+    async with app.run_test(size=(120, 40)) as pilot:
+        app.state.rig = await asyncio.to_thread(app.open_rig)
+        screen = app.screen
+        assert isinstance(screen, RecordScreen)
+        await key(pilot, "space")
+        await until(pilot, lambda: app.state.session_path is not None, "the session closed")
+        await until(pilot, lambda: bool(screen.accounts), "the trial's account")
+        text = " ".join(screen_text(app).split())
+        assert "trial1 is lossy" in text and "SEQ gaps" in text, text
+        assert "could not keep up at --speed 20" in text and "use --speed" in text, text
+        assert "check power" not in text  # nothing here was a silent device
+        await key(pilot, "enter")
+        await until(pilot, lambda: "Training failed" in screen_text(app), "the train step")
+        text = " ".join(screen_text(app).split())
+        assert "no trial to train on" in text and "trial1 (LOSSY" in text
+        await key(pilot, "q")
+    assert app.state.session_path is not None
+    (trial,) = open_session(app.state.session_path).trials
+    assert trial.status == "complete" and trial.lossy

@@ -56,6 +56,22 @@ async def test_a_refused_model_shows_its_reason_and_is_not_saved(tmp_path: Path)
         assert not (tmp_path / "store" / "models").exists()
 
 
+async def test_the_trials_not_trained_on_are_named_with_why(tmp_path: Path) -> None:
+    """Trial 2 lost 0.6 s of goniometer samples (lossy): the model is trained on trial 1
+    alone, and the verdict says which trial it left out and what that one lost."""
+    session = write_session(
+        tmp_path / "session", [trial(0), trial(1)], goniometer_holes={1: (2.0, 2.6)}
+    )
+    options = WizardOptions(sim=True, store=tmp_path / "store", max_points=150)
+    app = CalibrationApp(options, WizardState(session_path=session), start_at=4)
+    async with app.run_test(size=(120, 30)) as pilot:
+        await _trained(app, pilot)
+        text = " ".join(screen_text(app).split())
+    assert [r.name for r in app.state.report.rows] == ["trial1"]
+    assert "Not trained on: session/trial2 (LOSSY" in text, text
+    assert "no goniometer samples for 0.60 s" in text
+
+
 async def test_a_session_without_a_complete_trial_is_said_so_on_screen(tmp_path: Path) -> None:
     root = tmp_path / "session"
     with SessionWriter(root, {"participant_id": "p01"}) as writer:
