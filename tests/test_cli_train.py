@@ -212,3 +212,18 @@ def test_models_refuses_a_store_that_is_a_file(
     (tmp_path / "store").write_text("not a store\n")
     assert main(["models", "--store", str(tmp_path / "store")]) == 2
     assert "is not a folder" in capsys.readouterr().err
+
+
+def test_train_names_a_lossy_trial_and_what_it_lost(tmp_path: Path) -> None:
+    """Trial 2's goniometer went 0.6 s without a sample: train leaves it out, saying so."""
+    trials = [trial(0), trial(1)]
+    holes = {1: (2.0, 2.6)}
+    session = write_session(tmp_path / "s1", trials, settings=PROBE, goniometer_holes=holes)
+    report = tmp_path / "train.json"
+    argv = ["train", str(session), "--store", str(tmp_path / "store"), "--json", str(report)]
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main([*argv, *FAST]) == 0
+    assert "1 complete trials from 1 session(s); skipped s1/trial2 (LOSSY:" in out.getvalue()
+    (skipped,) = json.loads(report.read_text())["skipped"]
+    assert "no goniometer samples for 0.60 s" in skipped and "SEQ gaps: 300" in skipped

@@ -41,8 +41,9 @@ from .evaluate import add_feature_arguments, estimator_config, feature_options
 DEFAULTS = TrainingThresholds()
 HELP = """\
 Trains a user's model from the complete trials of one or more recorded sessions (`sonojoint
-record`, or the calibration wizard), in recording order; trials that were redone, aborted or cut
-short by a crash are skipped and listed.
+record`, or the calibration wizard), in recording order; trials that were redone, aborted, cut
+short by a crash, or lossy (more than 5 % of their frames or samples lost, or a 0.25 s gap: what
+they lost and why is said) are skipped and listed.
 
 Two results are printed. The paper's within-trial table: per trial, the first 2 and the last
 cycle dropped, 4/5 trains and 1/5 validates (RMSE, R^2, mean and sd). And the stream protocol,

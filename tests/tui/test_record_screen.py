@@ -113,9 +113,10 @@ async def test_a_lossy_trial_is_shown_with_its_cause_and_the_speed_to_use(tmp_pa
         assert "could not keep up at --speed 20" in text and "use --speed" in text, text
         assert "check power" not in text  # nothing here was a silent device
         await key(pilot, "enter")
-        await until(pilot, lambda: "Training failed" in screen_text(app), "the train step")
+        # The verdict's Static grows to its text at the next layout: wait for it.
+        await until(pilot, lambda: "(LOSSY" in screen_text(app), "the train step's verdict")
         text = " ".join(screen_text(app).split())
-        assert "no trial to train on" in text and "trial1 (LOSSY" in text
+        assert "Training failed: no trial to train on" in text and "trial1 (LOSSY" in text
         await key(pilot, "q")
     assert app.state.session_path is not None
     (trial,) = open_session(app.state.session_path).trials
