@@ -136,6 +136,7 @@ class _Watch:
         self.last_device_s = 0.0
         self.last_arrival_ns = 0
         self.pending = 0  # timeouts since the last sample, not judged yet
+        self.on_time = 0  # of those, the reads that returned on time
         self.timeout_ns = 0  # host time of the first of them
         self.received = 0
         self.steps = 0  # SEQ numbers the device used (lost ones included)
@@ -179,12 +180,16 @@ class _Watch:
                 self.history.popleft()
         return verdict
 
-    def on_timeout(self, now_ns: int) -> int:
-        """Count a timeout; returns how many in a row (from 2 on: the device really is silent)."""
+    def on_timeout(self, now_ns: int, held_up: bool) -> int:
+        """Count a timeout; returns how many in a row this thread waited for on time (from 2
+        on: the device really is silent). A read that returned well after its timeout was a
+        thread held up (a starved process): it says nothing about the device."""
         if self.pending == 0:
             self.timeout_ns = now_ns
+            self.on_time = 0
         self.pending += 1
-        return self.pending
+        self.on_time += 0 if held_up else 1
+        return self.on_time
 
     def live(self) -> LiveDelivery:
         with self.lock:
@@ -247,7 +252,8 @@ class Recorder:
         # Timeouts judged: "silent" (the device sent nothing) or "late" (this process was).
         self._timeouts = {(k, v): 0 for k in STREAMS for v in ("silent", "late")}
         self._error: str | None = None
-        self.last_problem: str | None = None  # the last transient device problem, for a UI
+        self._last_problem: str | None = None
+        self._problems: deque[str] = deque(maxlen=50)  # every problem said, oldest first
         self._deliveries: list[tuple[str, TrialDelivery]] = []  # (trial name, account)
 
     # -- life cycle -------------------------------------------------------------------------
@@ -351,6 +357,17 @@ class Recorder:
             return {k: {v: self._timeouts[k, v] for v in ("silent", "late")} for k in STREAMS}
 
     @property
+    def last_problem(self) -> str | None:
+        """The last transient device problem, with its cause, for a UI (None: none yet)."""
+        return self._last_problem
+
+    def problems(self) -> list[str]:
+        """Every transient problem said so far (the last 50), oldest first: what a UI that
+        polls may have missed between two looks."""
+        with self._lock:
+            return list(self._problems)
+
+    @property
     def error(self) -> str | None:
         """Why a thread stopped (a device that failed for good, a disk that refused)."""
         return self._error
@@ -449,14 +466,15 @@ class Recorder:
         believed = arrival_ns - aligned < MAX_DELAY_NS
         return np.where(believed, np.minimum(aligned, arrival_ns), arrival_ns)
 
-    def _timed_out(self, kind: str, err: DeviceError) -> None:
+    def _timed_out(self, kind: str, err: DeviceError, waited_s: float) -> None:
         self._count(f"{kind}_timeouts")
         if isinstance(err, DeviceDisconnectedError):
-            self.last_problem = f"{kind}: {err}"  # the driver saw the port or device go away
+            self._say(f"{kind}: {err}")  # the driver saw the port or device go away
             return
-        if self._watch[kind].on_timeout(self._clock_ns()) >= 2:
-            # Two reads in a row with nothing waiting: the device itself is silent.
-            self.last_problem = f"{kind}: {err}"
+        held_up = waited_s > 1.5 * self.read_timeout_s
+        if self._watch[kind].on_timeout(self._clock_ns(), held_up) >= 2:
+            # Two reads in a row, each back on time, with nothing: the device itself is silent.
+            self._say(f"{kind}: {err}")
 
     def _judge(self, kind: str, verdict: tuple[str, int] | None) -> None:
         if verdict is None:
@@ -466,20 +484,26 @@ class Recorder:
             self._timeouts[kind, what] += n
         if what == "late":
             behind = self._watch[kind].live().behind_s
-            self.last_problem = (
+            self._say(
                 f"{kind}: samples arrived up to {behind:.2f} s late: this process was starved "
                 "of CPU (or a simulated device fell behind), the device kept sampling"
             )
         else:
-            self.last_problem = f"{kind}: was silent for {n} reads of {self.read_timeout_s:g} s"
+            self._say(f"{kind}: was silent for {n} reads of {self.read_timeout_s:g} s")
+
+    def _say(self, problem: str) -> None:
+        with self._lock:
+            self._last_problem = problem
+            self._problems.append(problem)
 
     def _run_probe(self) -> None:
         probe = self.probe
         while not self._stop.is_set():
+            asked = time.monotonic()
             try:
                 frame = probe.read(self.read_timeout_s)
             except (DeviceTimeoutError, DeviceDisconnectedError) as err:
-                self._timed_out("probe", err)
+                self._timed_out("probe", err, time.monotonic() - asked)
                 continue
             except DeviceError as err:
                 self._fail(f"probe: {err}")
@@ -502,13 +526,14 @@ class Recorder:
         gonio = self.goniometer
         read_many = getattr(gonio, "read_available", None)
         while not self._stop.is_set():
+            asked = time.monotonic()
             try:
                 if read_many is not None:
                     samples: list[AngleSample] = read_many(self.read_timeout_s)
                 else:
                     samples = [gonio.read(self.read_timeout_s)]
             except (DeviceTimeoutError, DeviceDisconnectedError) as err:
-                self._timed_out("goniometer", err)
+                self._timed_out("goniometer", err, time.monotonic() - asked)
                 continue
             except DeviceError as err:
                 self._fail(f"goniometer: {err}")

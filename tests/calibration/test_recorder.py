@@ -269,8 +269,7 @@ def test_a_starved_process_is_not_taken_for_a_silent_device(rig: SimRig, tmp_pat
     plan = GuidedPlan(n_trials=1, n_cycles=8, period_s=1.0, rest_s=1.0, countdown_s=1.0)
     writer = SessionWriter(tmp_path / "s", {"participant_id": "p"})
     recorder = _record(rig, writer, during, plan)
-    if recorder.last_problem:
-        problems.add(recorder.last_problem)
+    problems.update(recorder.problems())  # every one said, also while this thread was busy
     assert starved
     assert not any("check power" in p for p in problems), problems
     timeouts = recorder.timeouts()
@@ -322,6 +321,7 @@ def test_a_silent_goniometer_is_said_so_and_its_trial_is_lossy(rig: SimRig, tmp_
 
     plan = GuidedPlan(n_trials=1, n_cycles=8, period_s=1.0, rest_s=1.0, countdown_s=1.0)
     recorder = _record(rig, SessionWriter(tmp_path / "s", {"participant_id": "p"}), during, plan)
+    problems.update(recorder.problems())
     assert "resumed" in state
     assert any("check power" in p for p in problems), problems
     assert recorder.timeouts()["goniometer"]["silent"] >= 2
