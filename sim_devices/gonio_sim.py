@@ -408,11 +408,12 @@ class PtyGoniometer(Closeable):
 
     def _run(self) -> None:
         while not self._stop.is_set():
+            master = self._master
+            # Waited for without the lock, so that `stall` and the sampling switches get it.
+            ready, _, _ = select.select([master], [], [], 0.002)
             with self._lock:
                 if self.core.unplugged:
                     break
-                master = self._master
-                ready, _, _ = select.select([master], [], [], 0.002)
                 baud = self._baud()
                 if ready:
                     self.core.receive(os.read(master, 4096), baud, self.true_now())

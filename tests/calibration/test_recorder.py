@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -331,3 +332,28 @@ def test_a_silent_goniometer_is_said_so_and_its_trial_is_lossy(rig: SimRig, tmp_
     assert gonio.timeouts >= 2 and gonio.longest_gap_s > 0.9
     codes = {c.code for c in trial.delivery.causes() if c.stream == "goniometer"}
     assert {"device_timeouts", "gap"} <= codes
+
+
+def test_a_trial_waits_for_the_samples_its_devices_deliver_after_it_ended(
+    rig: SimRig, tmp_path: Path
+) -> None:
+    """The goniometer adapter's thread is held up for 0.8 s of wall time (3.2 s of session
+    time) across the trial's end: its last samples arrive after the protocol ended the trial.
+    The trial waits for them (up to 5 s on the recorder's clock): none is missing."""
+    stalls: list[threading.Thread] = []
+
+    def during(protocol: GuidedProtocol, recorder: Recorder) -> None:
+        if protocol.phase == "recording" and protocol.trial_time_s > 2.5 and not stalls:
+            stalls.append(threading.Thread(target=rig.pty.stall, args=(0.8,)))
+            stalls[0].start()
+
+    recorder = _record(rig, SessionWriter(tmp_path / "s", {"participant_id": "p"}), during)
+    stalls[0].join()
+    (trial,) = open_session(tmp_path / "s").trials
+    d = trial.delivery
+    assert d is not None
+    gonio = d.goniometer
+    assert gonio.expected == 3000 and gonio.received + gonio.seq_gaps >= 2999
+    assert not any(c.code == "missing" for c in d.causes())
+    assert gonio.max_late_s > 1.0  # they were late: this is what the test is about
+    assert recorder.counters().angles_written >= 2999
