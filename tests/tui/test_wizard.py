@@ -52,7 +52,7 @@ SPEED = float(os.environ.get("TUI_SPEED", "1.5"))
 # model is validated inside what it was calibrated on (seed 0's trial 1 keeps 40 and 20 only,
 # and its model failed the RMSE threshold on trial 2's 60 deg cycles about one run in three).
 SEED = 4
-DEADLINE_S = 90.0
+DEADLINE_S = 300.0  # a safety net against a hang: training alone took 90 s under load 12
 T0 = [time.monotonic()]
 
 
