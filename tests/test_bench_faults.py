@@ -141,7 +141,7 @@ def test_count_detects_recovers_and_skips_iterations_that_sent_nothing() -> None
 def test_the_age_bound_comes_from_the_loop() -> None:
     config = LoopConfig(period_s=1 / 50, max_age_periods=3.0)
     bound_s, source = age_bound_s(config)
-    assert (bound_s, source) == (pytest.approx(3 / 50), "LoopConfig.max_age_s")
+    assert bound_s == pytest.approx(3 / 50) and source == "LoopConfig.max_age_s"
     assert age_bound_s(object()) == (FALLBACK_AGE_BOUND_S, age_bound_s(object())[1])
     assert age_bound_s(object())[1].startswith("2/63 s")
 
