@@ -12,12 +12,12 @@ from __future__ import annotations
 import csv
 import math
 from pathlib import Path
-from types import TracebackType
-from typing import IO, Self
+from typing import IO
 
 from firmware_py.runtime.loop import Iteration
 from hal.can_wire import State
 from hal.errors import OutputError
+from hal.lifecycle import Closeable
 
 FLUSH_ROWS = 63  # about a second of frames
 
@@ -84,8 +84,8 @@ def iteration_row(it: Iteration) -> list[str]:
     ]
 
 
-class FrameLog:
-    """A CSV file of `COLUMNS`, one row per `write`; a context manager that closes it."""
+class FrameLog(Closeable):
+    """A CSV file of `COLUMNS`, one row per iteration; `with` closes it (hal.lifecycle)."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -139,14 +139,3 @@ class FrameLog:
                 self._file.close()
             except OSError as err:
                 self._failed(err)
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
