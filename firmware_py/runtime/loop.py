@@ -495,6 +495,10 @@ class RuntimeLoop:
             sent, valid and sent, latency_ms, None if age_s is None else age_s * 1e3,
             self._last_report if sent else None, counter, self._skipped, reverified, sent_cause,
         )  # fmt: skip
+        return self._emit(record)
+
+    def _emit(self, record: Iteration) -> Iteration:
+        """The iteration is over: counters for the next, then the caller's hook."""
         self._skipped = 0
         self._iteration += 1
         if self.on_iteration is not None:
@@ -592,11 +596,7 @@ class RuntimeLoop:
             self._last_report if counter is not None else None, counter, self._skipped, None,
             self.sm.cause,
         )  # fmt: skip
-        self._skipped = 0
-        self._iteration += 1
-        if self.on_iteration is not None:
-            self.on_iteration(record)
-        return record
+        return self._emit(record)
 
     def _measure_lead(self, frame: Frame) -> None:
         if self._first_frame is None:
