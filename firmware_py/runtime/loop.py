@@ -45,7 +45,13 @@ from hal.video_source import EndOfStreamError
 
 from .health import ImageCheck, ImageCheckConfig, ImageClock, LatencyHistogram
 from .plausibility import ImageContent, PlausibilityConfig
-from .registration import Registration, RegistrationConfig, reacquire_verified, register
+from .registration import (
+    Registration,
+    RegistrationConfig,
+    RegistrationError,
+    reacquire_verified,
+    register,
+)
 from .state import Health, StateConfig, StateMachine, Transition
 from .watchdog import Watchdog
 
@@ -71,6 +77,9 @@ class LoopConfig:
     # host clock) is sent Valid, on the wall time base; frames older than it are skipped while
     # a newer one waits. Behind (a late frame, or frames skipped to reach it) for
     # `late_window` frames in a row: DEGRADED (IMAGE_TOO_OLD).
+    # Start-up registration is tried on this many frames (1 s at 63 Hz) before the node
+    # refuses to run (FAULT, REGISTRATION_FAILED): a poor first frame is not a poor placement.
+    startup_attempts: int = 63
     max_age_periods: float = 2.0
     late_window: int = 6
     # Of the model's kept points: the share the re-verification accepts (registration.py),
@@ -128,6 +137,7 @@ class RunStats:
     late_frames: int = 0  # frames processed but older than the bound at their send
     jumps: int = 0  # estimates that jumped as no wrist moves (each starts a hold)
     geometry_changes: int = 0  # frames of another size than the model's (FAULT)
+    startup_retries: int = 0  # frames the start-up registration refused before one passed
     quality_sum: float = 0.0  # of the angle frames' quality, over the frames with an estimate
     quality_min: float = math.inf
     angle_frames_sent: int = 0
@@ -231,18 +241,26 @@ class RuntimeLoop:
     def state(self) -> wire.State:
         return self.sm.state
 
-    def start(self, first: Frame) -> Registration:
+    def start(self, first: Frame, final: bool = True) -> Registration:
         """Start-up registration on `first`, then READY -> RUNNING. Raises `RegistrationError`
-        (after telling the bus: FAULT, REGISTRATION_FAILED) if the registration is too poor."""
+        if the registration is too poor, after telling the bus (FAULT, REGISTRATION_FAILED)
+        unless another frame is still to be tried (`final` False: the bus hears BOOT)."""
         self.link.state = self.sm.state
         try:
             registration = register(self.estimator, first.pixels, self.config.registration)
         except Exception:
+            if not final:
+                self._heartbeat()  # BOOT: a node that is starting, not a silent one
+                raise
             transition = self.sm.fault(wire.ErrorCode.REGISTRATION_FAILED)
             if transition is not None:
                 self._pending.append(transition)
             self._send_pending()
-            self._heartbeat()
+            self.link.state = self.sm.state
+            try:  # now, not when the schedule says: a BOOT heartbeat may have just gone out
+                self.link.send_heartbeat(self.sm.state)
+            except CanSendError:
+                self.stats.can_send_errors += 1
             raise
         self.stats.registration = registration
         self._note(self.sm.boot_done())
@@ -257,7 +275,7 @@ class RuntimeLoop:
         """Read the first frame (if not given), register, and loop until stopped."""
         if first is None:
             first = self.source.read(max(self.config.period_s * 50, 1.0))
-        self.start(first)
+        first = self._start_on_a_good_frame(first)
         if self.watchdog is not None:
             self.watchdog.start()
         try:
@@ -269,6 +287,24 @@ class RuntimeLoop:
         finally:
             self.finish()
         return self.stats
+
+    def _start_on_a_good_frame(self, first: Frame) -> Frame:
+        """`start` on `first`, or on one of the next `startup_attempts - 1` frames: the first
+        frame may show a posture far from every keyframe while a later one registers (two of
+        the 22 real test clips refused their first frame and registered 0.4 s later). Returns
+        the frame that registered; raises as `start` does once the last has failed."""
+        attempts = max(1, self.config.startup_attempts)
+        frame = first
+        for attempt in range(1, attempts + 1):
+            try:
+                self.start(frame, final=attempt == attempts)
+                return frame
+            except RegistrationError:
+                if attempt == attempts:
+                    raise
+            self.stats.startup_retries += 1
+            frame = self.source.read(max(self.config.period_s * 50, 1.0))
+        raise AssertionError("unreachable")  # the loop returns or raises
 
     def _limit_reached(self) -> bool:
         c = self.config
@@ -746,6 +782,7 @@ class RuntimeLoop:
             "reacquisitions": s.reacquisitions,
             "reverify_failures": s.reverify_failures,
             "geometry_changes": s.geometry_changes,
+            "startup_retries": s.startup_retries,
             "jumps": s.jumps,
             "image_clock_restarts": self.image_clock.restarts,
             "quality": {

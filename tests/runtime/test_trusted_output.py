@@ -24,7 +24,7 @@ from firmware_py.runtime.loop import Iteration
 from firmware_py.runtime.plausibility import PlausibilityConfig
 from firmware_py.runtime.registration import RegistrationConfig
 from hal.can_wire import ErrorCode, State
-from hal.types import GreyImage
+from hal.types import Frame, GreyImage
 
 from .test_hil import Rig, assert_safe, first_index
 from .test_hil import rig_factory as rig_factory  # the fixture, shared
@@ -198,3 +198,28 @@ def test_without_the_gates_and_the_verification_the_same_faults_send_wrong_valid
 
     its = rig.run({ONSET: on, END: off})
     assert len(wrong_valid(its, clean)) > 5
+
+
+def test_a_poor_first_frame_is_not_a_refusal_while_a_later_one_registers(
+    rig_factory: Callable[..., Rig],
+) -> None:
+    """The probe still lifted for the first 10 frames: start-up tries the next frames (at most
+    `startup_attempts`) and starts on the first that registers; nothing goes out Valid before."""
+    rig = rig_factory(max_seconds=2.0)
+    rig.sim.images.mode = "blank"
+    frames_seen = [0]
+    read = rig.sim.probe.read
+
+    def read_and_lift(timeout_s: float) -> Frame:
+        frames_seen[0] += 1
+        if frames_seen[0] == 10:
+            rig.sim.images.mode = None  # the bridge renders one frame ahead
+        return read(timeout_s)
+
+    rig.sim.probe.read = read_and_lift  # type: ignore[method-assign]
+    its = rig.run()
+    assert 8 <= rig.loop.stats.startup_retries <= 12
+    assert rig.loop.stats.registration is not None and rig.loop.stats.registration.passed
+    assert its[0].state is State.RUNNING and its[0].valid
+    assert sum(it.valid for it in its) >= 0.95 * len(its)
+    assert_safe(rig)
