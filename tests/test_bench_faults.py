@@ -111,9 +111,9 @@ def test_a_run_from_the_loops_copy_counts_as_a_run_from_the_start(fault: str) ->
 
 def test_a_clip_the_loop_refuses_to_start_on_is_reported_not_counted() -> None:
     estimator, clip = _sim()
-    images = clip.images.copy()
-    images[0] = np.random.default_rng(0).integers(0, 4, images[0].shape, dtype=np.uint8)
-    blind = dataclasses.replace(clip, images=images)  # no echo on the first frame
+    # No echo on any frame: start-up tries the next frames, and refuses at the last.
+    images = np.random.default_rng(0).integers(0, 4, clip.images.shape, dtype=np.uint8)
+    blind = dataclasses.replace(clip, images=images)
     result = run_clip(estimator, blind, [_case()], loop_config(FS), FALLBACK_AGE_BOUND_S)
     assert "start-up registration too poor" in result["refused"]
     assert result["rows"] == [] and "clean" not in result

@@ -303,7 +303,10 @@ class RuntimeLoop:
                 if attempt == attempts:
                     raise
             self.stats.startup_retries += 1
-            frame = self.source.read(max(self.config.period_s * 50, 1.0))
+            try:
+                frame = self.source.read(max(self.config.period_s * 50, 1.0))
+            except DeviceError:  # no next frame (a recording ended, the probe went): refuse now
+                self.start(frame, final=True)
         raise AssertionError("unreachable")  # the loop returns or raises
 
     def _limit_reached(self) -> bool:
