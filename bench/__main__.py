@@ -17,7 +17,6 @@ import importlib
 import json
 import os
 import shlex
-import subprocess
 import sys
 import time
 import traceback
@@ -85,20 +84,6 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-def _commit() -> str | None:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            cwd=BENCH_DIR,
-            capture_output=True,
-            text=True,
-            check=True,
-        )
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return out.stdout.strip()
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench", description=__doc__)
     parser.add_argument("names", nargs="*", metavar="NAME", help=f"some of {', '.join(NAMES)}")
@@ -110,10 +95,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     unknown = sorted(set(names) - set(NAMES))
     if unknown:
         parser.error(f"unknown bench(es) {', '.join(unknown)}; choose from {', '.join(NAMES)}")
+    from bench.bench_pipeline import commit  # here, not at the top: --help needs no OpenCV
 
     results: dict[str, Any] = {
         "started": time.strftime("%Y-%m-%d %H:%M:%S"),
-        "commit": _commit(),
+        "commit": commit(),
         "cpus": os.cpu_count(),
         "quick": args.quick,
         "benches": {},

@@ -44,7 +44,6 @@ import argparse
 import json
 import math
 import shlex
-import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -59,6 +58,7 @@ from bench.bench_pipeline import (
     SPLITS,
     Split,
     calibrate,
+    commit,
     load_split,
     machine,
     note,
@@ -163,7 +163,7 @@ def run(
     result: dict[str, Any] = {
         "command": command,
         "date": time.strftime("%Y-%m-%d %H:%M"),
-        "commit": _commit(),
+        "commit": commit(),
         "quick": quick,
         "threshold_deg": THRESHOLD_DEG,
         "age_bound_s": bound_s,
@@ -177,20 +177,6 @@ def run(
     result["machine_after"] = machine()
     result["elapsed_s"] = round(time.perf_counter() - t0, 1)
     return result
-
-
-def _commit() -> str | None:
-    try:
-        out = subprocess.run(
-            ["git", "describe", "--always", "--dirty"],
-            cwd=Path(__file__).resolve().parent,
-            capture_output=True,
-            text=True,
-            check=True,
-        )
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return out.stdout.strip()
 
 
 # --- the table -------------------------------------------------------------------------------

@@ -48,6 +48,7 @@ import dataclasses
 import json
 import math
 import os
+import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -162,6 +163,22 @@ def stats_ms(seconds: Sequence[float] | FloatArray) -> dict[str, float]:
         "p99_ms": float(np.percentile(a, 99)),
         "max_ms": float(a.max()),
     }
+
+
+def commit() -> str | None:
+    """The code the numbers were measured on: `git describe --always --dirty` (None outside
+    a git checkout)."""
+    try:
+        out = subprocess.run(
+            ["git", "describe", "--always", "--dirty"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return out.stdout.strip()
 
 
 def machine() -> dict[str, Any]:
