@@ -419,10 +419,11 @@ class RuntimeLoop:
         reverified: bool | None = None
         frame_late = False
         age_s: float | None = None
+        # No frame for longer than the stale bound: with no frame now, stale; with one, the
+        # frame after a gap, which ends an interruption.
+        gap = self._t_s - self._last_frame_t_s > c.stale_periods * c.period_s + 1e-9
         if frame is None:
-            stale = self._disconnected or (
-                self._t_s - self._last_frame_t_s > c.stale_periods * c.period_s + 1e-9
-            )
+            stale = self._disconnected or gap
             if stale:
                 self._interrupted = True
             health = Health(frame=False, stale=stale)
@@ -431,7 +432,6 @@ class RuntimeLoop:
             return self._geometry_changed(frame, work_start)
         else:
             self.stats.frames += 1
-            gap = self._t_s - self._last_frame_t_s > c.stale_periods * c.period_s + 1e-9
             self._last_frame_t_s = self._t_s
             self._measure_lead(frame)
             pixels = frame.pixels
