@@ -94,7 +94,7 @@ class ImageContent:
         self._match_age: int | None = None  # how far back the last frame's near copy was
         self._recent: npt.NDArray[np.float32] | None = None  # the last expected frame's thumb
         self._scratch = np.zeros_like(self._ring)
-        self.look = math.nan  # the last frame's, for reports
+        self.look = math.nan  # the last frame's measures behind its verdicts (for diagnosis)
         self.replay_ratio = math.nan
         self.replayed = False  # the last frame's verdicts: a replay, unlike every keyframe
         self.unlike = False
